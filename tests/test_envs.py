@@ -1,0 +1,118 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import ParallelEnv, SerialEnv
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_oat.envs import make_env, resolve_tasks
+
+
+@pytest.mark.parametrize(
+    "suite,task,obs_dim,action_dim",
+    [("metaworld", "box-close", 39, 4), ("robosuite", "lift", 60, 7), ("dm_control", "cheetah-run", 17, 6)],
+)
+def test_check_env_specs_and_dtypes(suite, task, obs_dim, action_dim):
+    env = make_env(suite, task, seed=0, max_steps=10)
+    check_env_specs(env)
+    td = env.rollout(10)
+    assert td["observation"].shape == (10, obs_dim) and td["observation"].dtype == torch.float32
+    assert td["action"].shape == (10, action_dim) and td["action"].dtype == torch.float32
+    assert td["next", "done"][-1].item(), "episode must be truncated at max_steps"
+
+
+def test_metaworld_success_entry_and_truncation():
+    env = make_env("metaworld", "coffee-pull", seed=0, max_steps=7)
+    td = env.rollout(100, break_when_any_done=True)
+    assert td.shape == (7,)
+    assert td["next", "success"].dtype == torch.bool and td["next", "success"].shape == (7, 1)
+    assert td["next", "truncated"][-1].item() and not td["next", "terminated"][-1].item()
+
+
+def test_reset_seed_restores_the_initial_state_and_resets_differ():
+    env = make_env("metaworld", "box-close", seed=3)
+    first, second = env.reset(), env.reset()
+    assert first["reset_seed"] != second["reset_seed"]
+    assert not torch.equal(first["observation"], second["observation"]), "a fresh layout at every reset"
+    again = env.reset(TensorDict({"reset_seed": first["reset_seed"]}))
+    assert torch.equal(again["observation"], first["observation"])
+    assert again["reset_seed"] == first["reset_seed"]
+
+
+def test_same_seed_same_layouts():
+    a, b = make_env("metaworld", "box-close", seed=5), make_env("metaworld", "box-close", seed=5)
+    for _ in range(3):
+        assert torch.equal(a.reset()["observation"], b.reset()["observation"])
+
+
+def test_robosuite_reset_seed_restores_state():
+    env = make_env("robosuite", "square", seed=0)
+    first = env.reset()
+    env.reset()
+    assert torch.equal(env.reset(TensorDict({"reset_seed": first["reset_seed"]}))["observation"], first["observation"])
+
+
+def test_task_one_hot_over_a_task_set():
+    tasks = resolve_tasks("metaworld", "mt4")
+    env = make_env("metaworld", "disassemble", tasks="mt4", seed=0)
+    td = env.reset()
+    assert td["task"].tolist() == [0.0, 0.0, 1.0, 0.0] and td["task_id"].item() == tasks.index("disassemble-v3")
+
+
+def test_robosuite_task_set_pads_observations():
+    env = make_env("robosuite", "lift", tasks="lift,stack", seed=0, max_steps=3)
+    check_env_specs(env)
+    obs = env.reset()["observation"]
+    assert obs.shape == (73,) and torch.all(obs[60:] == 0)
+
+
+def test_success_hold_terminates():
+    from torchrl_oat.experts import make_expert
+
+    env = make_env("metaworld", "coffee-pull", seed=0, success_hold=3)
+    expert = make_expert(env)
+    td = env.rollout(200, policy=expert, break_when_any_done=True)
+    success = td["next", "success"].squeeze(-1)
+    assert td["next", "terminated"][-1].item()
+    assert success[-3:].all()
+
+
+def test_task_sets_and_lists():
+    assert resolve_tasks("metaworld", "mt4") == ["box-close-v3", "coffee-pull-v3", "disassemble-v3", "stick-pull-v3"]
+    assert resolve_tasks("metaworld", "box-close, stick-pull-v3") == ["box-close-v3", "stick-pull-v3"]
+    assert resolve_tasks("robosuite", "robomimic") == ["lift", "can", "square"]
+    assert resolve_tasks("robosuite", "PickPlaceCan,Lift") == ["can", "lift"]
+
+
+@pytest.mark.parametrize(
+    "suite,task,match",
+    [("mujoco", "x", "valid suites: metaworld, robosuite, dm_control"),
+     ("metaworld", "box-open-v9", "valid tasks: assembly-v3"),
+     ("robosuite", "wipe", "valid tasks: lift, can, square, stack"),
+     ("dm_control", "cheetah-fly", "valid tasks: acrobot-swingup")],
+)
+def test_unknown_names_list_the_valid_ones(suite, task, match):
+    with pytest.raises(ValueError, match=match):
+        make_env(suite, task)
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="at most 500"):
+        make_env("metaworld", "box-close", max_steps=501)
+    with pytest.raises(ValueError, match="not in its task set"):
+        make_env("metaworld", "box-close", tasks="coffee-pull,stick-pull")
+    env = make_env("metaworld", "box-close")
+    td = env.reset()
+    td["action"] = torch.full((4,), float("nan"))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(td)
+
+
+def test_serial_and_parallel_envs():
+    def factory():
+        return make_env("metaworld", "box-close", seed=0, max_steps=5)
+
+    for batched in (SerialEnv(2, factory), ParallelEnv(2, factory)):
+        check_env_specs(batched)
+        td = batched.rollout(5)
+        assert td.shape == (2, 5)
+        batched.close()

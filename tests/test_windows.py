@@ -1,0 +1,47 @@
+import pytest
+import torch
+
+from torchrl_oat.windows import DemoWindows, make_windows, split_episodes
+
+
+def test_windows_never_cross_episodes(mw_demos):
+    data = mw_demos.data
+    w = make_windows(data, obs_horizon=3, horizon=32)
+    assert w["observation_history"].shape == (len(data), 3, 39)
+    assert w["vla_action", "chunk"].shape == (len(data), 32, 4) and w["action_is_pad"].shape == (len(data), 32)
+    ep, step = data["episode"], data["step"]
+    for i in torch.randperm(len(data))[:200].tolist():
+        rows = (ep == ep[i]).nonzero().squeeze(-1)
+        start, end = rows[0].item(), rows[-1].item()
+        t = i - start
+        # chunk: the episode's own future actions, then its last action repeated, flagged as padding
+        n_real = min(32, end - i + 1)
+        assert torch.equal(w["vla_action", "chunk"][i, :n_real], data["action"][i : i + n_real])
+        assert torch.equal(w["vla_action", "chunk"][i, n_real:], data["action"][end].expand(32 - n_real, 4))
+        assert w["action_is_pad"][i].tolist() == [False] * n_real + [True] * (32 - n_real)
+        # history: the last 3 observations of the same episode, the first one repeated at its start
+        hist = [data["observation"][start + max(t - k, 0)] for k in (2, 1, 0)]
+        assert torch.equal(w["observation_history"][i], torch.stack(hist))
+        assert step[i] == t
+
+
+def test_split_is_by_episode_per_task_and_seeded(mw_demos):
+    train, val = split_episodes(mw_demos.data, val_fraction=0.25, seed=0)
+    assert set(train).isdisjoint(val) and sorted(train + val) == list(range(8))
+    per_task = mw_demos.data["task_id"][mw_demos.data["step"] == 0]
+    assert sorted(per_task[val].tolist()) == [0, 1], "each task has one validation episode"
+    assert split_episodes(mw_demos.data, val_fraction=0.25, seed=0) == (train, val)
+    with pytest.raises(ValueError, match="val_fraction"):
+        split_episodes(mw_demos.data, val_fraction=1.0)
+
+
+def test_demo_windows_buffer_batches(mw_demos):
+    windows = DemoWindows(mw_demos, val_fraction=0.25)
+    assert set(windows.train["episode"].tolist()) == set(windows.train_episodes)
+    assert set(windows.val["episode"].tolist()) == set(windows.val_episodes)
+    batch = windows.buffer("train", batch_size=16).sample()
+    assert batch["observation_history"].shape == (16, 2, 39) and batch["vla_action", "chunk"].shape == (16, 32, 4)
+    assert batch["task"].shape == (16, 2) and batch["task_id"].shape == (16,)
+    assert torch.isin(batch["episode"], torch.tensor(windows.train_episodes)).all()
+    with pytest.raises(ValueError, match="split must be"):
+        windows.buffer("test")
