@@ -157,5 +157,5 @@ def _make_dm_control(task: str, *, seed: int, max_steps: int) -> EnvBase:
     return env
 
 
-__all__ = ["DEFAULT_MAX_STEPS", "SUITES", "TASK_SETS", "TaskEnv", "canonical_task", "episode_seed", "make_env", "resolve_tasks",
-           "valid_tasks"]
+__all__ = ["DEFAULT_MAX_STEPS", "SUITES", "TASK_SETS", "TaskEnv", "canonical_task", "episode_seed", "make_env",
+           "resolve_tasks", "valid_tasks"]

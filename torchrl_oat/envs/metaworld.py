@@ -41,7 +41,7 @@ class MetaWorldBackend:
         self.env.unwrapped._freeze_rand_vec = False
 
     def reset(self, seed: int) -> np.ndarray:
-        np.random.seed(seed)  # MetaWorld samples layouts from the global numpy state
+        np.random.seed(seed)  # noqa: NPY002 - MetaWorld samples layouts from the global numpy state
         obs, _ = self.env.reset(seed=seed)
         return obs
 

@@ -1,0 +1,81 @@
+"""OAT's validation MSE against training time: the default budget and a longer one.
+
+    python recipes/benchmark_oat_budget.py --demos runs/demos/mt4 --budget 4 --out runs/tok/budget.json
+
+Trains OAT with the default CPU config for ``budget`` × its default steps (the cosine schedule spans the whole
+run) and evaluates the EMA weights on the validation episodes every ``eval_every`` steps: normalised MSE at
+k = 1, 2, 4, 8. Writes the curve as JSON and a PNG of MSE versus training minutes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+import tyro  # noqa: E402
+
+from torchrl_oat import keys, metrics  # noqa: E402
+from torchrl_oat.demos import load_demos  # noqa: E402
+from torchrl_oat.tokenizers.factory import TRAIN_DEFAULTS, train_config, train_tokenizer  # noqa: E402
+from torchrl_oat.windows import DemoWindows  # noqa: E402
+
+
+@dataclass
+class Args:
+    demos: str
+    """Demo directory."""
+    out: str = "budget.json"
+    """The JSON curve; the PNG is written beside it."""
+    tokenizer: str = "oat"
+    """oat or oatx (or quest)."""
+    budget: float = 4.0
+    """Multiple of the default number of training steps."""
+    eval_every: int = 300
+    """Evaluation period in steps."""
+    seed: int = 0
+    """Seeds the split, the initialisation and the batches."""
+
+
+def main(args: Args) -> None:
+    torch.manual_seed(args.seed)
+    windows = DemoWindows(load_demos(args.demos), seed=args.seed)
+    steps = int(TRAIN_DEFAULTS[args.tokenizer]["steps"] * args.budget)
+    val_raw = windows.val[keys.ACTION_CHUNK_KEY]
+    curve = []
+
+    def evaluate(model, step, seconds):
+        mse = metrics.mse_by_prefix(model, model.normalizer.normalize(val_raw))
+        curve.append({"step": step, "train_seconds": seconds, "mse_by_prefix": mse})
+        logging.info("step %d (%.0f s): %s", step, seconds, mse)
+        return {f"mse_k{k}": v for k, v in mse.items()}
+
+    train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, steps=steps),
+                    evaluate=evaluate, eval_every=args.eval_every)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"tokenizer": args.tokenizer, "steps": steps, "curve": curve}, indent=2))
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for k in curve[-1]["mse_by_prefix"]:
+        ax.plot([c["train_seconds"] / 60 for c in curve], [c["mse_by_prefix"][k] for c in curve], marker="o",
+                label=f"k = {k}")
+    ax.axvline(TRAIN_DEFAULTS[args.tokenizer]["steps"] * curve[-1]["train_seconds"] / steps / 60, color="grey",
+               ls="--", lw=1, label="default budget")
+    ax.set(yscale="log", xlabel="training minutes (this CPU)", ylabel="validation MSE (normalised)",
+           title=f"{args.tokenizer}: {steps} steps")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out.with_suffix(".png"), dpi=120)
+    print(json.dumps(curve[-1]))
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    main(tyro.cli(Args))

@@ -1,0 +1,64 @@
+"""Train one action tokenizer on demo windows and save it as a single file.
+
+    python recipes/train_tokenizer.py --tokenizer oat --demos runs/demos/mt4 --out runs/tok/oat.pt
+    python recipes/train_tokenizer.py --tokenizer fast --demos runs/demos/mt4 --out runs/tok/fast.pt
+
+Learned tokenizers (oat, oatx, quest) train with the package's fit loop: bf16 autocast, EMA weights,
+a CSV log next to the output, and an atomic checkpoint that ``--resume`` continues from.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import tyro
+from torchrl.record.loggers import CSVLogger
+
+from torchrl_oat.demos import load_demos
+from torchrl_oat.tokenizers.factory import KINDS, train_config, train_tokenizer
+from torchrl_oat.windows import DemoWindows
+
+
+@dataclass
+class Args:
+    demos: str
+    """Demo directory (from recipes/generate_demos.py)."""
+    out: str
+    """The tokenizer file to write."""
+    tokenizer: str = "oat"
+    """One of oat, oatx, quest, bin, fast."""
+    steps: int | None = None
+    """Training steps (default: the kind's CPU-sized default)."""
+    horizon: int = 32
+    """Chunk length H."""
+    seed: int = 0
+    """Seeds the split, the initialisation and the batches."""
+    bf16: bool = True
+    """bf16 autocast (faster on this CPU)."""
+    resume: bool = False
+    """Continue a killed run from its checkpoint."""
+    quick: bool = False
+    """A few steps only (smoke tests); the result is not meaningful."""
+
+
+def main(args: Args) -> None:
+    if args.tokenizer not in KINDS:
+        raise SystemExit(f"--tokenizer must be one of {', '.join(KINDS)}, got {args.tokenizer!r}")
+    torch.manual_seed(args.seed)
+    out = Path(args.out)
+    windows = DemoWindows(load_demos(args.demos), horizon=args.horizon, seed=args.seed)
+    overrides = {"bf16": args.bf16} | ({"steps": args.steps} if args.steps else {}) | (
+        {"steps": 20, "warmup": 5} if args.quick else {})
+    logger = CSVLogger(exp_name=out.stem, log_dir=str(out.parent / "logs"))
+    tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
+                          checkpoint=out.with_name(out.name + ".ckpt"), resume=args.resume, logger=logger)
+    tok.save(out)
+    print(f"{args.tokenizer}: K={tok.num_tokens} V={tok.vocab_size} -> {out}")
+
+
+if __name__ == "__main__":
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    main(tyro.cli(Args))

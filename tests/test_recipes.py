@@ -1,0 +1,80 @@
+"""Each recipe end to end as a subprocess, on tiny budgets."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(*args, timeout=600):
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    proc = subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+                          env=env)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc.stdout
+
+
+def test_generate_demos_recipe(tmp_path):
+    out = run("recipes/generate_demos.py", "--suite", "metaworld", "--tasks", "coffee-pull", "--episodes", "2",
+              "--out", str(tmp_path / "d"))
+    assert "| coffee-pull-v3 | 1.000 | 2 | 2 |" in out and "steps/s" in out
+    assert json.loads((tmp_path / "d" / "meta.json").read_text())["episodes_kept"] == {"coffee-pull-v3": 2}
+
+
+@pytest.fixture(scope="module")
+def tokenizer_files(mw_demos_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("tok")
+    files = []
+    for kind in ("oat", "oatx", "quest", "bin", "fast"):
+        path = out / f"{kind}.pt"
+        printed = run("recipes/train_tokenizer.py", "--tokenizer", kind, "--demos", str(mw_demos_dir),
+                      "--out", str(path), "--quick")
+        assert f"{kind}: K=" in printed and path.exists()
+        files.append(path)
+    return files
+
+
+def test_train_tokenizer_recipe_writes_loadable_files_and_logs(tokenizer_files):
+    from torchrl_oat.tokenizers import load_tokenizer
+
+    kinds = [load_tokenizer(p).kind for p in tokenizer_files]
+    assert kinds == ["oat", "oatx", "quest", "bin", "fast"]
+    scalars = tokenizer_files[0].parent / "logs" / "oat" / "scalars" / "tokenizer_oat"
+    assert (scalars / "mse.csv").exists() and (scalars / "lr.csv").exists()
+
+
+def test_train_tokenizer_resume(mw_demos_dir, tmp_path):
+    path = tmp_path / "oat.pt"
+    run("recipes/train_tokenizer.py", "--tokenizer", "oat", "--demos", str(mw_demos_dir), "--out", str(path),
+        "--quick")
+    ckpt = path.with_name(path.name + ".ckpt")
+    assert ckpt.exists()
+    run("recipes/train_tokenizer.py", "--tokenizer", "oat", "--demos", str(mw_demos_dir), "--out", str(path),
+        "--quick", "--resume")
+
+
+def test_benchmark_tokenizers_recipe(mw_demos_dir, tokenizer_files, tmp_path):
+    out = tmp_path / "bench.json"
+    printed = run("recipes/benchmark_tokenizers.py", "--demos", str(mw_demos_dir), "--tokenizers",
+                  *map(str, tokenizer_files), "--out", str(out), "--samples", "200", "--speed-seconds", "0.05")
+    assert "| oat |" in printed and "| fast |" in printed
+    results = json.loads(out.read_text())
+    assert set(results["oat"]["mse_by_prefix"]) == {"1", "2", "4", "8"}
+    assert set(results["bin"]["mse_by_prefix"]) == {"full"} and results["bin"]["tokens_per_chunk"] == 128
+    for name in ("oat", "oatx", "quest", "bin"):
+        assert results[name]["decodable_rate"] == 1.0
+    assert 0.0 <= results["fast"]["decodable_rate"] < 1.0
+    assert "train_chunks_per_s_bf16" in results["oat"] and "train_chunks_per_s_fp32" in results["quest"]
+    assert (tmp_path / "bench_mse_by_prefix.png").exists() and (tmp_path / "bench_prefix_lab.png").exists()
+
+
+def test_bc_oat_quick(tmp_path):
+    out = tmp_path / "run"
+    run("recipes/bc_oat.py", "--quick", "--out", str(out), "--demos-dir", str(tmp_path / "demos"))
+    results = json.loads((out / "results.json").read_text())
+    assert results["expert_success"] and results["wall_s"] > 0

@@ -1,0 +1,144 @@
+"""Tokenizer metrics: reconstruction by prefix length, VRR, total decodability, token statistics, speed.
+
+All reconstruction figures are on validation chunks; MSE and VRR are in normalised action units unless
+named ``raw``. VRR follows FASTER: the share of (non-padding) action steps whose L1 error summed over the
+``D`` dims is below ``sigma``.
+
+Examples:
+    >>> import torch
+    >>> from torchrl_oat.normalize import ActionNormalizer
+    >>> from torchrl_oat.tokenizers import BinTokenizer
+    >>> tok = BinTokenizer(ActionNormalizer(-torch.ones(2), torch.ones(2)), horizon=4)
+    >>> x = torch.rand(10, 4, 2) * 2 - 1
+    >>> mse_by_prefix(tok, x)["full"] < 1e-5, vrr(tok, x), decodable_rate(tok, samples=100)
+    (True, 1.0, 1.0)
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+
+import torch
+
+from torchrl_oat.tokenizers.base import ChunkTokenizer
+from torchrl_oat.tokenizers.fast import PAD, FASTTokenizer
+
+PREFIXES = (1, 2, 4, 8)
+
+
+def _batched(fn, x: torch.Tensor, batch: int = 2048) -> torch.Tensor:
+    return torch.cat([fn(x[i : i + batch]) for i in range(0, x.shape[0], batch)])
+
+
+def prefix_lengths_for(tok: ChunkTokenizer, prefixes: Sequence[int] = PREFIXES) -> list[int]:
+    """The prefix lengths to report: ``prefixes`` up to ``K`` for prefix-decodable tokenizers, else none."""
+    return [k for k in prefixes if k <= tok.num_tokens] if tok.prefix_decodable else []
+
+
+def mse_by_prefix(tok: ChunkTokenizer, x: torch.Tensor, prefixes: Sequence[int] = PREFIXES) -> dict[str, float]:
+    """Normalised MSE of ``x [N, H, D]`` reconstructed from the first ``k`` ids, per ``k`` (``"full"`` if the
+    tokenizer is not prefix-decodable)."""
+    ids = _batched(tok.encode_normalized, x)
+    if not tok.prefix_decodable:
+        return {"full": ((_batched(tok.decode_normalized, ids) - x) ** 2).mean().item()}
+    return {str(k): ((_batched(tok.decode_normalized, ids[:, :k]) - x) ** 2).mean().item()
+            for k in prefix_lengths_for(tok, prefixes)}
+
+
+def raw_mse(tok: ChunkTokenizer, chunk: torch.Tensor) -> float:
+    """MSE in raw action units of the full-length reconstruction of raw chunks ``[N, H, D]``."""
+    return ((_batched(lambda c: tok.decode(tok.encode(c)), chunk) - chunk) ** 2).mean().item()
+
+
+def vrr(tok: ChunkTokenizer, x: torch.Tensor, pad: torch.Tensor | None = None, sigma: float = 0.1) -> float:
+    """Share of action steps (``pad [N, H]`` excluded) whose summed L1 error is below ``sigma``."""
+    recon = _batched(lambda c: tok.decode_normalized(tok.encode_normalized(c)), x)
+    ok = (recon - x).abs().sum(-1) < sigma  # [N, H]
+    keep = torch.ones_like(ok) if pad is None else ~pad
+    return (ok & keep).sum().item() / max(1, keep.sum().item())
+
+
+def random_sequences(tok: ChunkTokenizer, samples: int, seed: int = 0) -> list[torch.Tensor]:
+    """``samples`` random id sequences, their lengths spread over every decodable length."""
+    g = torch.Generator().manual_seed(seed)
+    lengths = range(1, tok.num_tokens + 1) if tok.prefix_decodable or isinstance(tok, FASTTokenizer) \
+        else [tok.num_tokens]
+    lengths = list(lengths)
+    out = []
+    for i in range(samples):
+        k = lengths[i % len(lengths)]
+        out.append(torch.randint(tok.vocab_size, (k,), generator=g))
+    return out
+
+
+def decodable_rate(tok: ChunkTokenizer, samples: int = 10_000, seed: int = 0) -> float:
+    """Share of random id sequences (every length 1..K) that decode to a finite chunk without failure."""
+    ok = 0
+    by_length: dict[int, list[torch.Tensor]] = {}
+    for seq in random_sequences(tok, samples, seed):
+        by_length.setdefault(seq.shape[0], []).append(seq)
+    for seqs in by_length.values():
+        ids = torch.stack(seqs)
+        chunk = tok.decode_normalized(ids)
+        good = torch.isfinite(chunk).flatten(1).all(-1)
+        if isinstance(tok, FASTTokenizer):
+            good &= ~tok.last_failed
+        ok += int(good.sum())
+    return ok / samples
+
+
+def token_stats(tok: ChunkTokenizer, x: torch.Tensor) -> dict[str, float]:
+    """Vocabulary usage, the most frequent token's share, normalised entropy and tokens per chunk."""
+    ids = _batched(tok.encode_normalized, x)
+    real = ids[ids != PAD] if isinstance(tok, FASTTokenizer) else ids.flatten()
+    counts = torch.bincount(real, minlength=tok.vocab_size).double()
+    p = counts / counts.sum()
+    nz = p[p > 0]
+    lengths = (ids != PAD).sum(-1).double() if isinstance(tok, FASTTokenizer) else \
+        torch.full((ids.shape[0],), float(tok.num_tokens), dtype=torch.float64)
+    return {
+        "vocab_usage": (counts > 0).double().mean().item(),
+        "max_token_freq": p.max().item(),
+        "entropy_norm": (-(nz * nz.log()).sum() / math.log(tok.vocab_size)).item(),
+        "tokens_per_chunk": lengths.mean().item(),
+        "tokens_per_chunk_max": lengths.max().item(),
+    }
+
+
+def codec_speed(tok: ChunkTokenizer, x: torch.Tensor, batch: int, seconds: float = 1.0) -> dict[str, float]:
+    """Encode and decode throughput (chunks/s) at ``batch`` on normalised chunks ``x``."""
+    xb = x[:batch] if x.shape[0] >= batch else x.repeat(math.ceil(batch / x.shape[0]), 1, 1)[:batch]
+    ids = tok.encode_normalized(xb)
+    out = {}
+    for name, fn in (("encode", lambda: tok.encode_normalized(xb)), ("decode", lambda: tok.decode_normalized(ids))):
+        fn()
+        n, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            fn()
+            n += 1
+        out[f"{name}_chunks_per_s_b{batch}"] = n * batch / (time.perf_counter() - start)
+    return out
+
+
+def train_throughput(tok: ChunkTokenizer, x: torch.Tensor, *, bf16: bool, batch: int = 128, steps: int = 5) -> float:
+    """Training chunks/s of a learned tokenizer (a copy: ``tok`` is untouched), fp32 or bf16 autocast."""
+    import copy
+
+    model = copy.deepcopy(tok).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    xb = x[:batch]
+
+    def step():
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            loss, _ = model.loss(xb)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    step()
+    start = time.perf_counter()
+    for _ in range(steps):
+        step()
+    return steps * xb.shape[0] / (time.perf_counter() - start)

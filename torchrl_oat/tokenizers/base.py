@@ -1,0 +1,182 @@
+"""``ChunkTokenizer``: the one interface every action tokenizer (OAT, OAT×, QueST, Bin, FAST) implements.
+
+A tokenizer maps raw action chunks ``[*B, H, D]`` to ids ``[*B, K]`` (long) and back. The action normaliser
+lives inside it, so both ends speak raw action units; ``encode_normalized`` / ``decode_normalized`` work in
+the normalised space that training losses and MSE figures use. Inputs are checked at the boundary: wrong
+shapes or dtypes, NaN/inf chunks and ids outside ``[0, V)`` raise a ``ValueError`` that names the problem.
+
+A tokenizer is one artifact: ``save(path)`` writes kind + config + statistics + weights to a single file,
+atomically; ``ChunkTokenizer.load(path)`` (or ``load_tokenizer``) restores it bit-exactly.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from torchrl_oat.normalize import ActionNormalizer
+
+FILE_FORMAT = "torchrl_oat.tokenizer/1"
+REGISTRY: dict[str, type[ChunkTokenizer]] = {}
+
+
+class ChunkTokenizer(nn.Module):
+    """Base class: subclasses implement ``_encode(x) -> ids`` and ``_decode(ids) -> x`` in normalised space.
+
+    Args:
+        normalizer: the action normaliser fitted on the demos (its ``action_dim`` is ``D``).
+        horizon: ``H``, actions per chunk.
+        config: the subclass's hyper-parameters (saved with the weights).
+    """
+
+    kind: ClassVar[str]
+    prefix_decodable: ClassVar[bool] = False
+    learned: ClassVar[bool] = False
+    """Whether the tokenizer has weights trained by gradient descent (see :mod:`torchrl_oat.training`)."""
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "kind" in cls.__dict__:
+            REGISTRY[cls.kind] = cls
+
+    def __init__(self, normalizer: ActionNormalizer, horizon: int, config: dict[str, Any]):
+        super().__init__()
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        self.normalizer = normalizer
+        self._horizon = horizon
+        self.config = dict(config)
+
+    # -- sizes ---------------------------------------------------------------------------------------
+    @property
+    def horizon(self) -> int:
+        """``H``: actions per chunk."""
+        return self._horizon
+
+    @property
+    def action_dim(self) -> int:
+        """``D``: action dimensions."""
+        return self.normalizer.action_dim
+
+    @property
+    def num_tokens(self) -> int:
+        """``K``: the (maximum) number of ids per chunk."""
+        raise NotImplementedError
+
+    @property
+    def vocab_size(self) -> int:
+        """``V``: ids lie in ``[0, V)``."""
+        raise NotImplementedError
+
+    # -- checks --------------------------------------------------------------------------------------
+    def check_chunk(self, chunk: torch.Tensor) -> None:
+        """Raise ``ValueError`` unless ``chunk`` is a finite float tensor ``[*B, H, D]``."""
+        if not isinstance(chunk, torch.Tensor) or not chunk.is_floating_point():
+            raise ValueError(f"chunk must be a float tensor, got {getattr(chunk, 'dtype', type(chunk))}")
+        if chunk.ndim < 2 or tuple(chunk.shape[-2:]) != (self.horizon, self.action_dim):
+            raise ValueError(
+                f"chunk must have shape [*B, {self.horizon}, {self.action_dim}] (H, D), got {tuple(chunk.shape)}"
+            )
+        if not torch.isfinite(chunk).all():
+            raise ValueError("chunk contains NaN/inf")
+
+    def check_ids(self, ids: torch.Tensor) -> None:
+        """Raise ``ValueError`` unless ``ids`` is an integer tensor ``[*B, k]`` with a valid ``k`` and values."""
+        if not isinstance(ids, torch.Tensor) or ids.is_floating_point() or ids.is_complex() or ids.dtype == torch.bool:
+            raise ValueError(f"ids must be an integer tensor, got {getattr(ids, 'dtype', type(ids))}")
+        if ids.ndim < 1:
+            raise ValueError("ids must have a token dimension [*B, k]")
+        k = ids.shape[-1]
+        if self.prefix_decodable:
+            if not 1 <= k <= self.num_tokens:
+                raise ValueError(f"a prefix must hold 1 to {self.num_tokens} ids, got {k}")
+        elif k != self.num_tokens:
+            raise ValueError(f"{self.kind} decodes exactly {self.num_tokens} ids (not prefix-decodable), got {k}")
+        if ids.numel() and (ids.min() < 0 or ids.max() >= self.vocab_size):
+            raise ValueError(f"ids must lie in [0, {self.vocab_size}), got range [{ids.min()}, {ids.max()}]")
+
+    # -- the interface -------------------------------------------------------------------------------
+    def encode_normalized(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised chunk ``[*B, H, D]`` → ids ``[*B, K]`` (long)."""
+        self.check_chunk(x)
+        batch = x.shape[:-2]
+        with torch.no_grad():
+            ids = self._encode(x.reshape(-1, self.horizon, self.action_dim).float())
+        return ids.reshape(*batch, ids.shape[-1])
+
+    def decode_normalized(self, ids: torch.Tensor) -> torch.Tensor:
+        """Ids ``[*B, k]`` → normalised chunk ``[*B, H, D]``, inside [-1, 1] (the demos' action range)."""
+        self.check_ids(ids)
+        batch = ids.shape[:-1]
+        with torch.no_grad():
+            x = self._decode(ids.reshape(-1, ids.shape[-1]).long())
+        return x.clamp(-1.0, 1.0).reshape(*batch, self.horizon, self.action_dim)
+
+    def encode(self, chunk: torch.Tensor) -> torch.Tensor:
+        """Raw chunk ``[*B, H, D]`` → ids ``[*B, K]`` (long)."""
+        self.check_chunk(chunk)
+        return self.encode_normalized(self.normalizer.normalize(chunk))
+
+    def decode(self, ids: torch.Tensor) -> torch.Tensor:
+        """Ids ``[*B, k]`` → raw chunk ``[*B, H, D]``; total: every valid id sequence decodes."""
+        return self.normalizer.unnormalize(self.decode_normalized(ids))
+
+    def fit(self, x: torch.Tensor) -> ChunkTokenizer:
+        """Fit the data-dependent, non-gradient parts on normalised chunks ``[N, H, D]`` (FAST's BPE)."""
+        return self
+
+    def _encode(self, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _decode(self, ids: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    # -- persistence ---------------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> None:
+        """Write kind, config, normaliser statistics and weights to one file, atomically."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        payload = {"format": FILE_FORMAT, "kind": self.kind, "horizon": self.horizon, "config": self.config,
+                   "action_dim": self.action_dim, "state_dict": self.state_dict()}
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> ChunkTokenizer:
+        """Restore a tokenizer saved with :meth:`save`; ``cls`` other than the base checks the kind."""
+        path = Path(path)
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=False)
+        except FileNotFoundError:
+            raise
+        except Exception as err:  # noqa: BLE001 - any unpickling failure means a corrupted file
+            raise ValueError(f"{path} is not a readable tokenizer file (corrupted?): {err}") from err
+        if not isinstance(payload, dict) or payload.get("format") != FILE_FORMAT:
+            raise ValueError(f"{path} is not a torchrl_oat tokenizer file")
+        kind = payload["kind"]
+        if kind not in REGISTRY:
+            raise ValueError(f"{path}: unknown tokenizer kind {kind!r}; known: {', '.join(sorted(REGISTRY))}")
+        if cls is not ChunkTokenizer and not issubclass(REGISTRY[kind], cls):
+            raise ValueError(f"{path} holds a {kind!r} tokenizer, not a {cls.kind!r} one")
+        normalizer = ActionNormalizer(torch.zeros(payload["action_dim"]), torch.zeros(payload["action_dim"]))
+        tok = REGISTRY[kind](normalizer, payload["horizon"], **payload["config"])
+        try:
+            tok.load_state_dict(payload["state_dict"])
+        except RuntimeError as err:
+            raise ValueError(f"{path}: weights do not match the {kind!r} config: {err}") from err
+        return tok.eval()
+
+    def extra_repr(self) -> str:
+        return f"H={self.horizon}, D={self.action_dim}, K={self.num_tokens}, V={self.vocab_size}"
+
+
+def load_tokenizer(path: str | os.PathLike) -> ChunkTokenizer:
+    """Load any saved tokenizer (the kind is read from the file)."""
+    import torchrl_oat.tokenizers  # noqa: F401  (registers every kind)
+
+    return ChunkTokenizer.load(path)

@@ -1,0 +1,134 @@
+"""Small pre-norm transformer blocks shared by the learned tokenizers (OAT, QueST).
+
+Written out rather than taken from ``nn.TransformerEncoderLayer`` for two measured CPU reasons (FACTS §6):
+the backward pass of ``F.scaled_dot_product_attention`` is very slow under bf16 autocast on this CPU, so
+attention is spelled out (matmul, softmax, matmul); and dropout's per-element random numbers cost 30-40% of a
+step, so dropout here draws one Bernoulli per (sample, token) row (``RowDropout``) — and is 0 by default.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+
+def sincos(length: int, dim: int) -> torch.Tensor:
+    """Fixed sinusoidal embedding ``[length, dim]`` (positions 0..length-1)."""
+    pos = torch.arange(length, dtype=torch.float32)[:, None]
+    freq = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(10000.0) / dim))
+    emb = torch.zeros(length, dim)
+    emb[:, 0::2] = torch.sin(pos * freq)
+    emb[:, 1::2] = torch.cos(pos * freq)[:, : dim // 2]
+    return emb
+
+
+class RowDropout(nn.Module):
+    """Drops whole token vectors ``[B, T, d]`` with one random draw per (sample, token)."""
+
+    def __init__(self, p: float):
+        super().__init__()
+        self.p = p
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        keep = torch.empty(x.shape[:-1] + (1,), device=x.device).bernoulli_(1.0 - self.p)
+        return x * keep.to(x.dtype) / (1.0 - self.p)
+
+
+class Attention(nn.Module):
+    """Multi-head attention with an optional boolean mask (True = may attend), written out.
+
+    Self-attention (``context=None``) uses one fused ``qkv`` projection; cross-attention projects the
+    queries and the context separately.
+    """
+
+    def __init__(self, dim: int, heads: int, cross: bool = False):
+        super().__init__()
+        if dim % heads:
+            raise ValueError(f"width {dim} is not divisible by {heads} heads")
+        self.heads = heads
+        if cross:
+            self.q, self.kv = nn.Linear(dim, dim), nn.Linear(dim, 2 * dim)
+        else:
+            self.qkv = nn.Linear(dim, 3 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor | None = None,
+                mask: torch.Tensor | None = None) -> torch.Tensor:
+        B, T, d = x.shape
+        h = self.heads
+        if context is None:
+            q, k, v = self.qkv(x).view(B, T, 3, h, d // h).permute(2, 0, 3, 1, 4)  # 3 x [B, h, T, d/h]
+        else:
+            S = context.shape[1]
+            q = self.q(x).view(B, T, h, d // h).transpose(1, 2)  # [B, h, T, d/h]
+            k, v = self.kv(context).view(B, S, 2, h, d // h).permute(2, 0, 3, 1, 4)  # 2 x [B, h, S, d/h]
+        att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(d // h))  # [B, h, T, S]
+        if mask is not None:
+            att = att.masked_fill(~mask, float("-inf"))
+        y = att.softmax(dim=-1) @ v  # [B, h, T, d/h]
+        return self.out(y.transpose(1, 2).reshape(B, T, d))
+
+
+class Block(nn.Module):
+    """Pre-norm block: self-attention, optional cross-attention, GELU feed-forward."""
+
+    def __init__(self, dim: int, heads: int, ff_dim: int, dropout: float = 0.0, cross: bool = False):
+        super().__init__()
+        self.norm1, self.attn = nn.LayerNorm(dim), Attention(dim, heads)
+        self.cross = Attention(dim, heads, cross=True) if cross else None
+        self.norm_x = nn.LayerNorm(dim) if cross else None
+        self.norm2 = nn.LayerNorm(dim)
+        self.ff = nn.Sequential(nn.Linear(dim, ff_dim), nn.GELU(), nn.Linear(ff_dim, dim))
+        self.drop = RowDropout(dropout)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, context: torch.Tensor | None = None,
+                context_mask: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.drop(self.attn(self.norm1(x), mask=mask))
+        if self.cross is not None:
+            x = x + self.drop(self.cross(self.norm_x(x), context=context, mask=context_mask))
+        return x + self.drop(self.ff(self.norm2(x)))
+
+
+def causal_mask(length: int) -> torch.Tensor:
+    """``[length, length]`` boolean mask: position i attends to 0..i."""
+    return torch.ones(length, length, dtype=torch.bool).tril()
+
+
+class ChunkDecoder(nn.Module):
+    """``H`` fixed sin/cos time queries, causal among themselves, cross-attending to ``K`` latent slots.
+
+    Shared by OAT (whose slots may be masked by nested dropout) and QueST.
+
+    Shape:
+        - slots: ``[B, K, d]`` → chunk ``[B, H, D]``.
+    """
+
+    def __init__(self, horizon: int, action_dim: int, dim: int, depth: int, heads: int, ff_dim: int,
+                 dropout: float = 0.0):
+        super().__init__()
+        self.register_buffer("queries", sincos(horizon, dim), persistent=False)  # [H, d]
+        self.register_buffer("mask", causal_mask(horizon), persistent=False)
+        self.blocks = nn.ModuleList(Block(dim, heads, ff_dim, dropout, cross=True) for _ in range(depth))
+        self.norm = nn.LayerNorm(dim)
+        self.head = nn.Linear(dim, action_dim)
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
+
+    def forward(self, slots: torch.Tensor) -> torch.Tensor:
+        B = slots.shape[0]
+        x = self.queries.expand(B, -1, -1)  # [B, H, d]
+        for block in self.blocks:
+            x = block(x, mask=self.mask, context=slots)
+        return self.head(self.norm(x))  # [B, H, D]
+
+
+def ff_width(dim: int) -> int:
+    """The feed-forward width used with model width ``dim`` (4×, as the reference's 256 → 1024)."""
+    return 4 * dim
+
+
+__all__ = ["Attention", "Block", "ChunkDecoder", "RowDropout", "causal_mask", "ff_width", "sincos"]

@@ -1,0 +1,117 @@
+"""QueST (Mete et al. 2024): causal-conv downsampling + causal transformer encoder + FSQ + chunk decoder.
+
+Encoder: linear embedding of each action step, causal 1-D convolutions (kernels ``[5, 3, 3]``, strides
+``[2, 2, 1]``: 32 steps → 8 tokens; GroupNorm(8) + Mish after each), sin/cos positions, causal transformer
+layers, projection to the FSQ latent. Decoder: the codes projected back to width ``d`` and the shared
+:class:`~torchrl_oat.tokenizers.layers.ChunkDecoder` (``H`` causal time queries cross-attending to them).
+L1 loss. Not prefix-decodable: a decode needs all ``K`` ids.
+
+Examples:
+    >>> import torch
+    >>> from torchrl_oat.normalize import ActionNormalizer
+    >>> tok = QueSTTokenizer(ActionNormalizer(-torch.ones(4), torch.ones(4)), horizon=32, width=64)
+    >>> tok.num_tokens, tok.encode(torch.zeros(2, 32, 4)).shape
+    (8, torch.Size([2, 8]))
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from torchrl_oat.normalize import ActionNormalizer
+from torchrl_oat.tokenizers.base import ChunkTokenizer
+from torchrl_oat.tokenizers.fsq import FSQ
+from torchrl_oat.tokenizers.layers import Block, ChunkDecoder, causal_mask, ff_width, sincos
+
+
+class CausalConv(nn.Module):
+    """Conv1d over time padded on the left only (step t sees steps ≤ t), then GroupNorm and Mish.
+
+    Shape:
+        - ``[B, d, T]`` → ``[B, d, floor((T - 1) / stride) + 1]``.
+    """
+
+    def __init__(self, dim: int, kernel: int, stride: int, groups: int = 8):
+        super().__init__()
+        self.pad = kernel - 1
+        self.conv = nn.Conv1d(dim, dim, kernel, stride)
+        self.norm = nn.GroupNorm(groups, dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.mish(self.norm(self.conv(F.pad(x, (self.pad, 0)))))
+
+
+class QueSTTokenizer(ChunkTokenizer):
+    """QueST (``kind="quest"``).
+
+    Args:
+        normalizer: the action normaliser.
+        horizon: ``H``.
+        levels: FSQ levels (``[8, 5, 5, 5]``).
+        width: model width ``d`` (256 in QueST).
+        kernels, strides: the causal conv stack (``K = H / prod(strides)``).
+        encoder_depth, decoder_depth, heads: transformer sizes (2, 4, 4).
+        dropout: dropout rate.
+    """
+
+    kind = "quest"
+    learned = True
+
+    def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, *, levels: Sequence[int] = (8, 5, 5, 5),
+                 width: int = 256, kernels: Sequence[int] = (5, 3, 3), strides: Sequence[int] = (2, 2, 1),
+                 encoder_depth: int = 2, decoder_depth: int = 4, heads: int = 4, dropout: float = 0.0):
+        config = dict(levels=list(levels), width=width, kernels=list(kernels), strides=list(strides),
+                      encoder_depth=encoder_depth, decoder_depth=decoder_depth, heads=heads, dropout=dropout)
+        super().__init__(normalizer, horizon, config)
+        if len(kernels) != len(strides):
+            raise ValueError(f"kernels and strides differ in length: {list(kernels)}, {list(strides)}")
+        length = horizon
+        for s in strides:
+            length = (length - 1) // s + 1
+        self.K = length
+        d = width
+        self.fsq = FSQ(levels)
+        self.embed = nn.Linear(self.action_dim, d)
+        self.convs = nn.Sequential(*(CausalConv(d, k, s) for k, s in zip(kernels, strides, strict=True)))
+        self.register_buffer("pos", sincos(self.K, d), persistent=False)
+        self.register_buffer("mask", causal_mask(self.K), persistent=False)
+        self.encoder = nn.ModuleList(Block(d, heads, ff_width(d), dropout) for _ in range(encoder_depth))
+        self.enc_norm = nn.LayerNorm(d)
+        self.project_in = nn.Linear(d, self.fsq.dim)
+        self.project_out = nn.Linear(self.fsq.dim, d)
+        self.decoder = ChunkDecoder(horizon, self.action_dim, d, decoder_depth, heads, ff_width(d), dropout)
+
+    @property
+    def num_tokens(self) -> int:
+        return self.K
+
+    @property
+    def vocab_size(self) -> int:
+        return self.fsq.vocab_size
+
+    def latents(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised chunk ``[B, H, D]`` → (codes ``[B, K, C]``, ids ``[B, K]``)."""
+        h = self.convs(self.embed(x).transpose(1, 2)).transpose(1, 2) + self.pos  # [B, K, d]
+        for block in self.encoder:
+            h = block(h, mask=self.mask)
+        return self.fsq(self.project_in(self.enc_norm(h)))
+
+    def reconstruct(self, codes: torch.Tensor) -> torch.Tensor:
+        """Codes ``[B, K, C]`` → normalised chunk ``[B, H, D]``."""
+        return self.decoder(self.project_out(codes))
+
+    def loss(self, x: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        """L1 reconstruction loss on a normalised batch ``[B, H, D]``."""
+        codes, _ = self.latents(x)
+        loss = F.l1_loss(self.reconstruct(codes).float(), x)
+        return loss, {"l1": loss.item()}
+
+    def _encode(self, x: torch.Tensor) -> torch.Tensor:
+        return self.latents(x)[1]
+
+    def _decode(self, ids: torch.Tensor) -> torch.Tensor:
+        return self.reconstruct(self.fsq.ids_to_codes(ids)).float()

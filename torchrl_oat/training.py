@@ -1,0 +1,211 @@
+"""The one generic fit loop: AdamW, warm-up + cosine schedule, grad clipping, EMA weights, bf16 autocast,
+tqdm progress, a TorchRL logger, periodic atomic checkpoints and resume.
+
+A model trains if it has ``loss(batch) -> (loss, info)``; ``batches`` is any callable returning the next
+batch (e.g. a replay buffer's ``sample``). The EMA copy (``torch.optim.swa_utils.AveragedModel`` with the
+reference's power schedule) is what evaluation should use; :func:`fit` returns it.
+
+Examples:
+    >>> import torch
+    >>> from torch import nn
+    >>> class Quadratic(nn.Module):
+    ...     def __init__(self):
+    ...         super().__init__()
+    ...         self.w = nn.Parameter(torch.tensor([3.0]))
+    ...     def loss(self, batch):
+    ...         loss = ((self.w - batch) ** 2).mean()
+    ...         return loss, {"loss": loss.item()}
+    >>> cfg = TrainConfig(steps=200, lr=0.1, warmup=10, progress=False)
+    >>> ema = fit(Quadratic(), lambda: torch.zeros(1), cfg)
+    >>> abs(ema.module.w.item()) < 0.1
+    True
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from torch.optim.swa_utils import AveragedModel
+from tqdm.auto import tqdm
+
+
+@dataclass
+class TrainConfig:
+    """Hyper-parameters of :func:`fit`."""
+
+    steps: int = 1000
+    """Optimiser steps."""
+    lr: float = 1e-3
+    """Peak learning rate."""
+    weight_decay: float = 0.0
+    """AdamW weight decay."""
+    betas: tuple[float, float] = (0.9, 0.95)
+    """AdamW betas."""
+    warmup: int = 100
+    """Linear warm-up steps."""
+    min_lr_ratio: float = 0.1
+    """The cosine schedule decays to ``lr * min_lr_ratio``."""
+    grad_clip: float = 1.0
+    """Gradient-norm clipping."""
+    ema_power: float = 0.75
+    """EMA decay at step n is ``min(ema_max, 1 - (1 + n) ** -ema_power)``."""
+    ema_max: float = 0.9999
+    """Largest EMA decay."""
+    bf16: bool = True
+    """Autocast the forward pass to bfloat16 (a real speed-up on CPUs with AMX)."""
+    max_seconds: float | None = None
+    """Stop early once training has run this long (the schedule still spans ``steps``)."""
+    log_every: int = 50
+    """Log (and update the progress bar) every so many steps."""
+    checkpoint_every: int = 500
+    """Write the checkpoint every so many steps (and at the end)."""
+    progress: bool = True
+    """Show a tqdm progress bar."""
+
+
+def ema_avg_fn(power: float, max_decay: float) -> Callable:
+    """``AveragedModel`` averaging with the decay schedule ``1 - (1 + n) ** -power`` capped at ``max_decay``."""
+
+    def avg(averaged: torch.Tensor, current: torch.Tensor, num_averaged: torch.Tensor) -> torch.Tensor:
+        decay = min(max_decay, 1.0 - (1.0 + float(num_averaged)) ** -power)
+        return averaged * decay + current * (1.0 - decay)
+
+    return avg
+
+
+def make_optimizer(model: nn.Module, cfg: TrainConfig):
+    """AdamW and the warm-up + cosine schedule (TorchRL/torch library parts, nothing hand-rolled)."""
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay,
+                                  fused=True)
+    warmup = max(1, min(cfg.warmup, cfg.steps - 1))
+    schedule = torch.optim.lr_scheduler.SequentialLR(
+        optimizer,
+        [torch.optim.lr_scheduler.LinearLR(optimizer, start_factor=1.0 / warmup, total_iters=warmup),
+         torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, cfg.steps - warmup),
+                                                    eta_min=cfg.lr * cfg.min_lr_ratio)],
+        milestones=[warmup],
+    )
+    return optimizer, schedule
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def fit(
+    model: nn.Module,
+    batches: Callable[[], Any],
+    cfg: TrainConfig,
+    *,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
+    logger=None,
+    log_prefix: str = "train",
+    evaluate: Callable[[nn.Module, int, float], dict[str, float]] | None = None,
+    eval_every: int = 0,
+) -> AveragedModel:
+    """Train ``model`` in place on ``batches()``; returns its EMA (``AveragedModel``, in eval mode).
+
+    Args:
+        model: has ``loss(batch) -> (loss tensor, dict of floats)``.
+        batches: returns the next training batch.
+        cfg: the hyper-parameters.
+        checkpoint: where to write the training state (model, EMA, optimiser, schedule, step, RNG).
+        resume: continue from ``checkpoint`` if it exists (a killed run goes on where it stopped).
+        logger: a TorchRL logger (``torchrl.record.loggers``); its ``log_scalar`` receives the losses,
+            the learning rate and the throughput.
+        log_prefix: prefix of the logged scalar names.
+        evaluate: called as ``evaluate(ema_model, step, train_seconds)`` every ``eval_every`` steps and at the
+            end (``train_seconds`` excludes evaluation time); its figures are logged as
+            ``{log_prefix}/eval_{name}``, with ``train_seconds``.
+        eval_every: evaluation period in steps (0: only at the end, if ``evaluate`` is given).
+    """
+    if cfg.steps < 1:
+        raise ValueError(f"steps must be >= 1, got {cfg.steps}")
+    model.train()
+    optimizer, schedule = make_optimizer(model, cfg)
+    # parameters only: the buffers (normaliser statistics, masks) are constants copied with the model
+    ema = AveragedModel(model, avg_fn=ema_avg_fn(cfg.ema_power, cfg.ema_max))
+    step, elapsed = 0, 0.0
+    path = Path(checkpoint) if checkpoint is not None else None
+    if resume and path is not None and path.exists():
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        if state["config"] != asdict(cfg):
+            raise ValueError(f"{path} was written with another training config; remove it or match the config")
+        model.load_state_dict(state["model"])
+        ema.load_state_dict(state["ema"])
+        optimizer.load_state_dict(state["optimizer"])
+        schedule.load_state_dict(state["schedule"])
+        torch.set_rng_state(state["rng"])
+        step, elapsed = state["step"], state["elapsed"]
+
+    def save() -> None:
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            _atomic_save({"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
+                          "schedule": schedule.state_dict(), "rng": torch.get_rng_state(), "step": step,
+                          "elapsed": elapsed, "config": asdict(cfg)}, path)
+
+    bar = tqdm(total=cfg.steps, initial=step, desc=log_prefix, disable=not cfg.progress)
+    window_start, window_steps = time.perf_counter(), 0
+    while step < cfg.steps and (cfg.max_seconds is None or elapsed < cfg.max_seconds):
+        tick = time.perf_counter()
+        batch = batches()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            loss, info = model.loss(batch)
+        if not math.isfinite(loss.item()):
+            raise FloatingPointError(f"{log_prefix}: loss became {loss.item()} at step {step}")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        optimizer.step()
+        schedule.step()
+        ema.update_parameters(model)
+        step += 1
+        window_steps += 1
+        elapsed += time.perf_counter() - tick
+        bar.update(1)
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            rate = window_steps / (time.perf_counter() - window_start)
+            bar.set_postfix({k: f"{v:.4g}" for k, v in info.items()})
+            if logger is not None:
+                for k, v in {**info, "grad_norm": float(grad_norm), "lr": schedule.get_last_lr()[0],
+                             "steps_per_s": rate}.items():
+                    logger.log_scalar(f"{log_prefix}/{k}", v, step=step)
+            window_start, window_steps = time.perf_counter(), 0
+        if evaluate is not None and eval_every and step % eval_every == 0 and step < cfg.steps:
+            _log_eval(evaluate, ema, logger, log_prefix, step, elapsed)
+        if path is not None and step % cfg.checkpoint_every == 0:
+            save()
+    bar.close()
+    save()
+    if evaluate is not None:
+        _log_eval(evaluate, ema, logger, log_prefix, step, elapsed)
+    model.eval()
+    return ema.eval()
+
+
+def _log_eval(evaluate, ema: AveragedModel, logger, prefix: str, step: int, elapsed: float) -> None:
+    ema.eval()
+    with torch.no_grad():
+        figures = evaluate(ema.module, step, elapsed)
+    ema.train()
+    if logger is not None:
+        for k, v in {**figures, "train_seconds": elapsed}.items():
+            logger.log_scalar(f"{prefix}/eval_{k}", v, step=step)
+
+
+def ema_model(ema: AveragedModel) -> nn.Module:
+    """A plain copy of the EMA weights as the model's own class (for saving and evaluation)."""
+    return copy.deepcopy(ema.module).eval()
