@@ -22,6 +22,7 @@ bc: $(STAMP)
 	$(PY) recipes/bc_oat.py $(ARGS)
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest $(ARGS)
 
 lint: $(STAMP)

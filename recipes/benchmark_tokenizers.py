@@ -45,6 +45,8 @@ class Args:
     """The split seed used in training."""
     speed_seconds: float = 1.0
     """Seconds per encode/decode throughput measurement."""
+    train_steps: int = 5
+    """Timed training steps per precision for the training throughput."""
 
 
 def measure(tok, val_x, val_raw, pad, args: Args) -> dict:
@@ -58,7 +60,7 @@ def measure(tok, val_x, val_raw, pad, args: Args) -> dict:
     if tok.learned:
         for bf16 in (False, True):
             result[f"train_chunks_per_s_{'bf16' if bf16 else 'fp32'}"] = metrics.train_throughput(
-                tok, val_x, bf16=bf16)
+                tok, val_x, bf16=bf16, steps=args.train_steps)
     return result
 
 

@@ -41,7 +41,7 @@ class Args:
     resume: bool = False
     """Continue a killed run from its checkpoint."""
     quick: bool = False
-    """A few steps only (smoke tests); the result is not meaningful."""
+    """A few steps of a tiny model (smoke tests); the result is not meaningful."""
 
 
 def main(args: Args) -> None:
@@ -52,9 +52,11 @@ def main(args: Args) -> None:
     windows = DemoWindows(load_demos(args.demos), horizon=args.horizon, seed=args.seed)
     overrides = {"bf16": args.bf16} | ({"steps": args.steps} if args.steps else {}) | (
         {"steps": 20, "warmup": 5} if args.quick else {})
+    model = {"width": 32, "encoder_depth": 1, "decoder_depth": 1} if args.quick and args.tokenizer in (
+        "oat", "oatx", "quest") else {}
     logger = CSVLogger(exp_name=out.stem, log_dir=str(out.parent / "logs"))
     tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
-                          checkpoint=out.with_name(out.name + ".ckpt"), resume=args.resume, logger=logger)
+                          checkpoint=out.with_name(out.name + ".ckpt"), resume=args.resume, logger=logger, **model)
     tok.save(out)
     print(f"{args.tokenizer}: K={tok.num_tokens} V={tok.vocab_size} -> {out}")
 

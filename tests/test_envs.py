@@ -116,3 +116,16 @@ def test_serial_and_parallel_envs():
         td = batched.rollout(5)
         assert td.shape == (2, 5)
         batched.close()
+
+
+def test_reset_seed_reaches_the_env_through_transforms_and_batched_envs():
+    from torchrl.envs import StepCounter
+
+    seed = torch.tensor(1234)
+    expected = make_env("metaworld", "box-close", seed=0).reset(TensorDict({"reset_seed": seed}))["observation"]
+    transformed = make_env("metaworld", "box-close", seed=9).append_transform(StepCounter())
+    assert torch.equal(transformed.reset(TensorDict({"reset_seed": seed}))["observation"], expected)
+    batched = SerialEnv(2, lambda: make_env("metaworld", "box-close", seed=9))
+    td = batched.reset(TensorDict({"reset_seed": torch.stack([seed, seed + 1])}, [2]))
+    assert torch.equal(td["observation"][0], expected) and td["reset_seed"].tolist() == [1234, 1235]
+    batched.close()

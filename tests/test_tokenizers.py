@@ -196,30 +196,29 @@ def test_prefix_lengths():
         prefix_lengths(8, "random")
 
 
-def test_nested_dropout_only_masks_a_suffix(monkeypatch):
-    tok = make("oat").train()
-    seen = []
-    real = tok.reconstruct
-
-    def spy(codes, keep=None):
-        seen.append(keep)
-        slots = tok.latent_embed(codes) + tok.slot_embed
-        masked = torch.arange(tok.K) >= keep[:, None]
-        out = real(codes, keep)
-        # masked slots are exactly the suffix k..K-1 and only they are replaced by the mask token
-        for row, k in enumerate(keep.tolist()):
-            assert masked[row].tolist() == [False] * k + [True] * (tok.K - k)
-        assert slots.shape[1] == tok.K
-        return out
-
-    monkeypatch.setattr(tok, "reconstruct", spy)
+def test_nested_dropout_only_masks_a_suffix():
+    tok = make("oat").eval()
+    codes, _ = tok.latents(smooth_chunks(4, 32, 4))  # [4, K, C]
+    keep = torch.tensor([1, 2, 4, 8])
+    suffix_changed, prefix_changed = codes.clone(), codes.clone()
+    for row, k in enumerate(keep.tolist()):
+        suffix_changed[row, k:] = -codes[row, k:] + 0.3
+        prefix_changed[row, k - 1] = -codes[row, k - 1] + 0.3
+    out = tok.reconstruct(codes, keep)
+    assert torch.allclose(tok.reconstruct(suffix_changed, keep), out), "slots >= k are masked"
+    assert not torch.allclose(tok.reconstruct(prefix_changed, keep), out), "slots < k are used"
     torch.manual_seed(0)
-    tok.loss(smooth_chunks(64, 32, 4))
-    keep = seen[0]
-    assert set(keep.tolist()) <= {1, 2, 4, 8} and len(set(keep.tolist())) == 4
+    assert set(tok.sample_prefix(1000).tolist()) == {1, 2, 4, 8}
+
+
+def test_oatx_trains_without_nested_dropout(monkeypatch):
     oatx = make("oatx").train()
     assert isinstance(oatx, OATxTokenizer) and not oatx.nested_dropout
-    assert oatx.reconstruct.__self__ is oatx
+    seen = []
+    real = oatx.reconstruct
+    monkeypatch.setattr(oatx, "reconstruct", lambda codes, keep=None: seen.append(keep) or real(codes, keep))
+    oatx.loss(smooth_chunks(8, 32, 4))
+    assert seen == [None]
 
 
 def test_prefix_decoding_ignores_the_suffix():

@@ -72,12 +72,13 @@ class TrainConfig:
     """Show a tqdm progress bar."""
 
 
-def ema_avg_fn(power: float, max_decay: float) -> Callable:
-    """``AveragedModel`` averaging with the decay schedule ``1 - (1 + n) ** -power`` capped at ``max_decay``."""
+def ema_multi_avg_fn(power: float, max_decay: float) -> Callable:
+    """``AveragedModel`` multi-tensor averaging with the decay ``1 - (1 + n) ** -power``, capped at ``max_decay``."""
 
-    def avg(averaged: torch.Tensor, current: torch.Tensor, num_averaged: torch.Tensor) -> torch.Tensor:
+    @torch.no_grad()
+    def avg(averaged: list[torch.Tensor], current: list[torch.Tensor], num_averaged) -> None:
         decay = min(max_decay, 1.0 - (1.0 + float(num_averaged)) ** -power)
-        return averaged * decay + current * (1.0 - decay)
+        torch._foreach_lerp_(averaged, current, 1.0 - decay)
 
     return avg
 
@@ -136,7 +137,7 @@ def fit(
     model.train()
     optimizer, schedule = make_optimizer(model, cfg)
     # parameters only: the buffers (normaliser statistics, masks) are constants copied with the model
-    ema = AveragedModel(model, avg_fn=ema_avg_fn(cfg.ema_power, cfg.ema_max))
+    ema = AveragedModel(model, multi_avg_fn=ema_multi_avg_fn(cfg.ema_power, cfg.ema_max))
     step, elapsed = 0, 0.0
     path = Path(checkpoint) if checkpoint is not None else None
     if resume and path is not None and path.exists():

@@ -92,6 +92,8 @@ class TaskEnv(EnvBase):
                 keys.SUCCESS: Binary(n=1, shape=(1,), dtype=torch.bool),
             }
         )
+        # the reset seed is also state, which reset reads: TransformedEnv and batched envs forward state keys
+        self.state_spec = Composite({keys.RESET_SEED: Unbounded((), dtype=torch.int64)})
         self.action_spec = Bounded(-1.0, 1.0, (backend.action_dim,), dtype=torch.float32)
         self.reward_spec = Unbounded((1,), dtype=torch.float32)
         self.done_spec = Composite(

@@ -27,12 +27,14 @@ MODEL_DEFAULTS: dict[str, dict[str, Any]] = {
     "bin": {},
     "fast": {},
 }
+# Sized for at most 5 minutes on a 2-core CPU: many small steps at a high peak lr train further per CPU
+# minute than the reference's batch 256 at lr 5e-5 (which needs ~250k GPU steps).
 TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
-    "oat": {"steps": 1200, "lr": 1e-3, "warmup": 50},
-    "oatx": {"steps": 1200, "lr": 1e-3, "warmup": 50},
-    "quest": {"steps": 1200, "lr": 1e-3, "warmup": 50, "weight_decay": 1e-4},
+    "oat": {"steps": 2400, "lr": 3e-3, "warmup": 50},
+    "oatx": {"steps": 2400, "lr": 3e-3, "warmup": 50},
+    "quest": {"steps": 2400, "lr": 3e-3, "warmup": 50, "weight_decay": 1e-4},
 }
-BATCH_SIZE = 128
+BATCH_SIZE = 64
 
 
 def build_tokenizer(kind: str, normalizer: ActionNormalizer, horizon: int, **overrides) -> ChunkTokenizer:

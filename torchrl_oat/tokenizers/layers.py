@@ -39,7 +39,7 @@ class RowDropout(nn.Module):
 
 
 class Attention(nn.Module):
-    """Multi-head attention with an optional boolean mask (True = may attend), written out.
+    """Multi-head attention with an optional additive mask (0 = may attend, -inf = may not), written out.
 
     Self-attention (``context=None``) uses one fused ``qkv`` projection; cross-attention projects the
     queries and the context separately.
@@ -68,7 +68,7 @@ class Attention(nn.Module):
             k, v = self.kv(context).view(B, S, 2, h, d // h).permute(2, 0, 3, 1, 4)  # 2 x [B, h, S, d/h]
         att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(d // h))  # [B, h, T, S]
         if mask is not None:
-            att = att.masked_fill(~mask, float("-inf"))
+            att = att + mask.to(att.dtype)
         y = att.softmax(dim=-1) @ v  # [B, h, T, d/h]
         return self.out(y.transpose(1, 2).reshape(B, T, d))
 
@@ -98,6 +98,11 @@ def causal_mask(length: int) -> torch.Tensor:
     return torch.ones(length, length, dtype=torch.bool).tril()
 
 
+def additive(mask: torch.Tensor) -> torch.Tensor:
+    """Boolean mask (True = may attend) → additive float mask (0 or -inf) for :class:`Attention`."""
+    return torch.zeros(mask.shape).masked_fill(~mask, float("-inf"))
+
+
 class ChunkDecoder(nn.Module):
     """``H`` fixed sin/cos time queries, causal among themselves, cross-attending to ``K`` latent slots.
 
@@ -111,7 +116,7 @@ class ChunkDecoder(nn.Module):
                  dropout: float = 0.0):
         super().__init__()
         self.register_buffer("queries", sincos(horizon, dim), persistent=False)  # [H, d]
-        self.register_buffer("mask", causal_mask(horizon), persistent=False)
+        self.register_buffer("mask", additive(causal_mask(horizon)), persistent=False)
         self.blocks = nn.ModuleList(Block(dim, heads, ff_dim, dropout, cross=True) for _ in range(depth))
         self.norm = nn.LayerNorm(dim)
         self.head = nn.Linear(dim, action_dim)
@@ -131,4 +136,4 @@ def ff_width(dim: int) -> int:
     return 4 * dim
 
 
-__all__ = ["Attention", "Block", "ChunkDecoder", "RowDropout", "causal_mask", "ff_width", "sincos"]
+__all__ = ["Attention", "Block", "ChunkDecoder", "RowDropout", "additive", "causal_mask", "ff_width", "sincos"]

@@ -33,7 +33,7 @@ from torch import nn
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import ChunkTokenizer
 from torchrl_oat.tokenizers.fsq import FSQ
-from torchrl_oat.tokenizers.layers import Block, ChunkDecoder, ff_width, sincos
+from torchrl_oat.tokenizers.layers import Block, ChunkDecoder, additive, ff_width, sincos
 
 NESTED_MODES = ("pow2", "uniform")
 
@@ -107,7 +107,7 @@ class OATTokenizer(ChunkTokenizer):
         self.action_embed = nn.Linear(D, d)
         self.registers = nn.Parameter(torch.randn(num_tokens, d) * 0.02)
         self.register_buffer("time_embed", sincos(horizon, d), persistent=False)  # [H, d]
-        self.register_buffer("enc_mask", register_mask(horizon, num_tokens), persistent=False)
+        self.register_buffer("enc_mask", additive(register_mask(horizon, num_tokens)), persistent=False)
         self.encoder = nn.ModuleList(Block(d, heads, ff_width(d), dropout) for _ in range(encoder_depth))
         self.enc_norm = nn.LayerNorm(d)
         self.to_latent = nn.Linear(d, C)

@@ -25,7 +25,7 @@ from torch import nn
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import ChunkTokenizer
 from torchrl_oat.tokenizers.fsq import FSQ
-from torchrl_oat.tokenizers.layers import Block, ChunkDecoder, causal_mask, ff_width, sincos
+from torchrl_oat.tokenizers.layers import Block, ChunkDecoder, additive, causal_mask, ff_width, sincos
 
 
 class CausalConv(nn.Module):
@@ -78,7 +78,7 @@ class QueSTTokenizer(ChunkTokenizer):
         self.embed = nn.Linear(self.action_dim, d)
         self.convs = nn.Sequential(*(CausalConv(d, k, s) for k, s in zip(kernels, strides, strict=True)))
         self.register_buffer("pos", sincos(self.K, d), persistent=False)
-        self.register_buffer("mask", causal_mask(self.K), persistent=False)
+        self.register_buffer("mask", additive(causal_mask(self.K)), persistent=False)
         self.encoder = nn.ModuleList(Block(d, heads, ff_width(d), dropout) for _ in range(encoder_depth))
         self.enc_norm = nn.LayerNorm(d)
         self.project_in = nn.Linear(d, self.fsq.dim)
