@@ -61,7 +61,8 @@ def test_train_tokenizer_resume(mw_demos_dir, tmp_path):
 def test_benchmark_tokenizers_recipe(mw_demos_dir, tokenizer_files, tmp_path):
     out = tmp_path / "bench.json"
     printed = run("recipes/benchmark_tokenizers.py", "--demos", str(mw_demos_dir), "--tokenizers",
-                  *map(str, tokenizer_files), "--out", str(out), "--samples", "200", "--speed-seconds", "0.05", "--train-steps", "1")
+                  *map(str, tokenizer_files), "--out", str(out), "--samples", "200", "--speed-seconds", "0.05",
+                  "--train-steps", "1")
     assert "| oat |" in printed and "| fast |" in printed
     results = json.loads(out.read_text())
     assert set(results["oat"]["mse_by_prefix"]) == {"1", "2", "4", "8"}

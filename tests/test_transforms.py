@@ -146,7 +146,7 @@ def test_bad_ids_and_mismatched_tokenizer():
     with pytest.raises(ValueError, match="1 to 4 ids"):
         env.step(td)
     with pytest.raises(ValueError, match="action dim is 7"):
-        mw_env(bin_tok(dim=7)).full_action_spec
+        check_env_specs(mw_env(bin_tok(dim=7)))
     with pytest.raises(ValueError, match="num_exec"):
         OATDetokenize(tok, num_exec=H + 1)
 
