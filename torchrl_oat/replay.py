@@ -41,6 +41,18 @@ def demo_chunks(actions: torch.Tensor, horizon: int) -> torch.Tensor:
     return torch.cat([actions, pad]).reshape(n, horizon, -1)
 
 
+def _succeeds(env, td: TensorDict, key, values: torch.Tensor) -> bool:
+    """Step ``env`` with each of ``values`` at ``key`` until a success (True) or the episode's end (False)."""
+    for value in values:
+        td = env.step(td.set(key, value))
+        if td["next", keys.SUCCESS].any():
+            return True
+        if td["next", "done"].any():
+            return False
+        td = td["next"]
+    return False
+
+
 def replay_episode(demos: Demos, episode: int, tokenizer: ChunkTokenizer | None = None,
                    num_tokens: int | None = None) -> bool:
     """Replay one demo episode (raw, or through the tokenizer keeping ``num_tokens`` ids); did it succeed?"""
@@ -50,31 +62,14 @@ def replay_episode(demos: Demos, episode: int, tokenizer: ChunkTokenizer | None 
     meta = demos.meta
     task = meta["tasks"][int(rows[keys.TASK_ID][0])]
     env = make_env(meta["suite"], task, tasks=meta["tasks"], max_steps=meta["max_steps"], success_hold=1)
-    td = env.reset(TensorDict({keys.RESET_SEED: rows[keys.RESET_SEED][0]}))
+    reset = TensorDict({keys.RESET_SEED: rows[keys.RESET_SEED][0]})
     if tokenizer is None:
-        for action in rows[keys.ACTION]:
-            td = env.step(td.set(keys.ACTION, action))
-            if td["next", keys.SUCCESS].any():
-                return True
-            if td["next", "done"].any():
-                return False
-            td = td["next"]
-        return False
+        return _succeeds(env, env.reset(reset), keys.ACTION, rows[keys.ACTION])
     env = env.append_transform(OATDetokenize(tokenizer, num_exec=tokenizer.horizon))
-    td = env.reset(TensorDict({keys.RESET_SEED: rows[keys.RESET_SEED][0]}))
-    chunks = TensorDict({keys.ACTION_CHUNK_KEY: demo_chunks(rows[keys.ACTION], tokenizer.horizon)},
-                        batch_size=[-(-rows.shape[0] // tokenizer.horizon)])
-    tokens = OATTokenize(tokenizer)(chunks)[keys.ACTION_TOKENS_KEY]
-    if num_tokens is not None:
-        tokens = tokens[:, :num_tokens]
-    for ids in tokens:
-        td = env.step(td.set(keys.ACTION_TOKENS_KEY, ids))
-        if td["next", keys.SUCCESS].any():
-            return True
-        if td["next", "done"].any():
-            return False
-        td = td["next"]
-    return False
+    chunks = demo_chunks(rows[keys.ACTION], tokenizer.horizon)
+    tokens = OATTokenize(tokenizer)(TensorDict({keys.ACTION_CHUNK_KEY: chunks}, chunks.shape[:1]))
+    ids = tokens[keys.ACTION_TOKENS_KEY][:, :num_tokens]  # [n_chunks, k]
+    return _succeeds(env, env.reset(reset), keys.ACTION_TOKENS_KEY, ids)
 
 
 def replay_success(demos: Demos, episodes: Sequence[int], tokenizer: ChunkTokenizer | None = None,
