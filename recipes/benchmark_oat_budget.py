@@ -76,6 +76,6 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.basicConfig(level=logging.INFO, format="%(message)s", force=True)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     main(tyro.cli(Args))

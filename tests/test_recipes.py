@@ -81,3 +81,13 @@ def test_bc_oat_quick(tmp_path):
     assert results["expert_success"] and results["wall_s"] > 0
     assert set(results["tokenizer"]["mse_by_prefix"]) == {"1", "2", "4", "8"}
     assert (out / "tokenizer.pt").exists()
+
+
+def test_benchmark_oat_budget_recipe(mw_demos_dir, tmp_path):
+    out = tmp_path / "budget.json"
+    run("recipes/benchmark_oat_budget.py", "--demos", str(mw_demos_dir), "--budget", "0.01", "--eval-every", "12",
+        "--out", str(out))
+    curve = json.loads(out.read_text())["curve"]
+    assert [c["step"] for c in curve] == [12, 24]
+    assert curve[0]["train_seconds"] < curve[1]["train_seconds"]
+    assert set(curve[-1]["mse_by_prefix"]) == {"1", "2", "4", "8"} and out.with_suffix(".png").exists()
