@@ -89,7 +89,7 @@ def main(args: Args) -> None:
           "prefix: " + ", ".join(f"k={k}: {v:.4f}" for k, v in mse.items()))
 
     # 3-4. policy and evaluation
-    logging.warning("the token policy and evaluation stages are coming (issues 4-5)")
+    logging.warning("the token policy and evaluation stages are coming with the token-policy issue")
 
     results = {"config": asdict(args), "expert_success": meta["expert_success"], "demos": str(demos_dir),
                "tokenizer": {"kind": tok.kind, "num_tokens": tok.num_tokens, "mse_by_prefix": mse},
