@@ -1,29 +1,37 @@
-"""The main job: demos → OAT tokenizer → token policy → evaluation, on MetaWorld MT4 by default.
+"""The main job: demos → tokenizer → token policy → closed-loop evaluation per prefix length, on MetaWorld MT4.
 
-    python recipes/bc_oat.py                 # the default run
-    python recipes/bc_oat.py --quick         # a tiny smoke run (its numbers are not meaningful)
+    python recipes/bc_oat.py                       # the default run (OAT, 50 demos per task)
+    python recipes/bc_oat.py --tokenizer bin       # the same recipe with another tokenizer (or none)
+    python recipes/bc_oat.py --quick --out /tmp/x  # a ~2-minute smoke run (its numbers are not meaningful)
 
-Stages whose output exists are skipped and training resumes from its checkpoint, so a killed run picks up
-where it stopped. This version runs the demo and tokenizer stages and measures the tokenizer on the
-validation episodes; the policy and evaluation stages land with their issues.
+Every stage writes its output atomically into the run directory and is skipped when that output exists;
+``--resume`` continues a killed training stage from its checkpoint. ``results.json``, ``results.md`` and
+``success_latency.png`` summarise the run.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 import tyro
-from torchrl.record.loggers import CSVLogger
+from torchrl.envs.utils import ExplorationType
+from torchrl.record.loggers import get_logger
 
-from torchrl_oat import keys, metrics
-from torchrl_oat.demos import generate_demos, load_demos
+from torchrl_oat import keys, metrics, report
+from torchrl_oat.bc import TRAIN_DEFAULTS, train_policy
+from torchrl_oat.chunk_policy import ChunkPolicy
+from torchrl_oat.demos import generate_demos, load_demos, package_versions
+from torchrl_oat.evaluation import evaluate_policy, latency_by_prefix
+from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.tokenizers import load_tokenizer
 from torchrl_oat.tokenizers.factory import KINDS, train_config, train_tokenizer
+from torchrl_oat.training import TrainConfig
 from torchrl_oat.windows import DemoWindows
 
 
@@ -36,68 +44,139 @@ class Args:
     demos_per_task: int = 50
     """Successful expert demonstrations per task (the paper's setting: 50)."""
     tokenizer: str = "oat"
-    """One of oat, oatx, quest, bin, fast."""
+    """oat, oatx, quest, bin, fast, or none (a continuous chunk-regression policy, same encoder and budget)."""
     tokenizer_steps: int | None = None
     """Tokenizer training steps (default: the kind's CPU-sized default)."""
+    policy_steps: int = TRAIN_DEFAULTS["steps"]
+    """Policy training steps (batch 256)."""
+    eval_episodes: int = 50
+    """Evaluation episodes per task, for each prefix length."""
+    prefixes: tuple[int, ...] = (1, 2, 4, 8)
+    """Prefix lengths k to evaluate (prefix-decodable tokenizers; the others are evaluated at their full length)."""
+    num_envs: int = 8
+    """Envs stepped together during evaluation (ParallelEnv workers)."""
+    num_exec: int = 16
+    """Actions executed per decision (of the 32 in a chunk)."""
+    greedy: bool = False
+    """Evaluate with argmax ids (TorchRL DETERMINISTIC) instead of sampling (temperature 1, top-k 10, the paper)."""
+    seed: int = 0
+    """Seeds the demos, training and the evaluation episodes."""
+    device: str = "cpu"
+    """Torch device (this project trains and evaluates on CPU)."""
     bf16: bool = True
     """bf16 autocast for training (faster on this CPU)."""
-    seed: int = 0
-    """Seeds demos, training and evaluation."""
+    logger: str = "csv"
+    """TorchRL logger: csv, tensorboard or wandb (the latter two if installed)."""
     out: str | None = None
     """Run directory (default runs/<suite>-<tasks>-<tokenizer>-seed<seed>)."""
     demos_dir: str | None = None
     """Where the demos live (default runs/demos/<suite>-<tasks>-<n>-seed<seed>, shared between runs)."""
+    resume: bool = False
+    """Continue a killed training stage from its checkpoint (else an existing checkpoint is overwritten)."""
     quick: bool = False
-    """A tiny smoke run (2 demos per task, 20 tokenizer steps); its numbers are not meaningful."""
+    """A ~2-minute smoke run (tiny demos, models, budgets, 1 episode per task); its numbers are not meaningful."""
 
 
-def main(args: Args) -> None:
+def main(args: Args) -> dict:
     start = time.perf_counter()
-    if args.tokenizer not in KINDS:
-        raise SystemExit(f"--tokenizer must be one of {', '.join(KINDS)}, got {args.tokenizer!r}")
+    if args.tokenizer not in (*KINDS, "none"):
+        raise SystemExit(f"--tokenizer must be one of {', '.join(KINDS)}, none; got {args.tokenizer!r}")
+    if args.device != "cpu":
+        raise SystemExit(f"--device {args.device!r}: this version trains and evaluates on cpu only")
     if args.quick:
-        args.demos_per_task, args.tokenizer_steps = 2, 20
+        args.demos_per_task, args.eval_episodes, args.num_envs = 2, 1, 4
+        args.tokenizer_steps, args.policy_steps = 20, 20
     tasks_name = args.tasks.replace(",", "+")
     out = Path(args.out or f"runs/{args.suite}-{tasks_name}-{args.tokenizer}-seed{args.seed}"
                            + ("-quick" if args.quick else ""))
     demos_dir = Path(args.demos_dir or f"runs/demos/{args.suite}-{tasks_name}-{args.demos_per_task}-seed{args.seed}")
     out.mkdir(parents=True, exist_ok=True)
-    logger = CSVLogger(exp_name="bc_oat", log_dir=str(out / "logs"))
+    logger = get_logger(args.logger, logger_name=str(out / "logs"), experiment_name="bc_oat")
     torch.manual_seed(args.seed)
 
-    # 1. demos
-    if (demos_dir / "meta.json").exists():
-        demos = load_demos(demos_dir)
-    else:
-        demos = generate_demos(args.suite, args.tasks, episodes=args.demos_per_task, out=demos_dir, seed=args.seed)
+    # 1. demos (shared between runs)
+    demos = load_demos(demos_dir) if (demos_dir / "meta.json").exists() else generate_demos(
+        args.suite, args.tasks, episodes=args.demos_per_task, out=demos_dir, seed=args.seed)
     meta = demos.meta
     print(f"demos: {meta['num_episodes']} episodes, {meta['num_transitions']} transitions in {demos_dir}")
+    windows = DemoWindows(demos, seed=args.seed)
+    small = {"width": 32, "depth": 1} if args.quick else {}
 
     # 2. tokenizer
-    windows = DemoWindows(demos, seed=args.seed)
-    tok_path = out / "tokenizer.pt"
-    if tok_path.exists():
-        tok = load_tokenizer(tok_path)
+    tok, tok_summary = None, {"kind": "none", "num_tokens": None}
+    if args.tokenizer != "none":
+        tok_path = out / "tokenizer.pt"
+        if tok_path.exists():
+            tok = load_tokenizer(tok_path)
+        else:
+            overrides = {"bf16": args.bf16} | ({"steps": args.tokenizer_steps} if args.tokenizer_steps else {})
+            model = ({"width": 32, "encoder_depth": 1, "decoder_depth": 1} if args.tokenizer in ("oat", "oatx")
+                     else {"width": 32}) if args.quick and args.tokenizer in ("oat", "oatx", "quest") else {}
+            tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
+                                  checkpoint=out / "tokenizer.ckpt", resume=args.resume, logger=logger, **model)
+            tok.save(tok_path)
+        val_x = tok.normalizer.normalize(windows.val[keys.ACTION_CHUNK_KEY])
+        mse = metrics.mse_by_prefix(tok, val_x)
+        tok_summary = {"kind": tok.kind, "num_tokens": tok.num_tokens, "vocab_size": tok.vocab_size,
+                       "tokens_per_chunk": metrics.token_stats(tok, val_x)["tokens_per_chunk"],
+                       "val_mse_by_prefix": mse}
+        print(f"tokenizer {tok.kind}: K={tok.num_tokens}, V={tok.vocab_size}; validation MSE by prefix: "
+              + ", ".join(f"k={k}: {v:.4f}" for k, v in mse.items()))
+
+    # 3. policy
+    policy_cls = ChunkPolicy if tok is None else TokenPolicy
+    policy_path = out / "policy.pt"
+    if policy_path.exists():
+        policy = policy_cls.load(policy_path)
     else:
-        overrides = {"bf16": args.bf16} | ({"steps": args.tokenizer_steps} if args.tokenizer_steps else {})
-        tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
-                              checkpoint=out / "tokenizer.ckpt", resume=True, logger=logger)
-        tok.save(tok_path)
-    val_x = tok.normalizer.normalize(windows.val[keys.ACTION_CHUNK_KEY])
-    mse = metrics.mse_by_prefix(tok, val_x)
-    print(f"tokenizer {args.tokenizer}: K={tok.num_tokens}, V={tok.vocab_size}; validation MSE (normalised) by "
-          "prefix: " + ", ".join(f"k={k}: {v:.4f}" for k, v in mse.items()))
+        cfg = TrainConfig(**{**TRAIN_DEFAULTS, "steps": args.policy_steps, "bf16": args.bf16,
+                             **({"warmup": 5} if args.quick else {})})
+        policy = train_policy(windows, tok, cfg=cfg, checkpoint=out / "policy.ckpt", resume=args.resume,
+                              logger=logger, **small)
+        policy.save(policy_path)
 
-    # 3-4. policy and evaluation
-    logging.warning("the token policy and evaluation stages are coming with the token-policy issue")
+    # 4. closed-loop evaluation per prefix length, and latency at batch 1
+    prefixes = [k for k in args.prefixes if tok is not None and tok.prefix_decodable and k <= tok.num_tokens] or [None]
+    evals = {}
+    torch.set_num_threads(1)  # the env workers take the other core; batch-1 decisions are op-overhead bound
+    for k in prefixes:
+        name = str(k or (tok.num_tokens if tok is not None else "chunk"))
+        path = out / "eval" / f"k{name}.json"
+        if path.exists():
+            evals[name] = json.loads(path.read_text())
+        else:
+            evals[name] = evaluate_policy(
+                policy, args.suite, meta["tasks"], tokenizer=tok, episodes_per_task=args.eval_episodes,
+                num_tokens=k, num_envs=args.num_envs, num_exec=args.num_exec, seed=args.seed,
+                exploration=ExplorationType.DETERMINISTIC if args.greedy else ExplorationType.RANDOM)
+            report.write_json(path, evals[name])
+        logger.log_scalar("eval/success", evals[name]["success"], step=int(k or 0))
+        print(f"k={name}: success {evals[name]['success']:.3f} "
+              f"({', '.join(f'{t} {s:.2f}' for t, s in evals[name]['success_by_task'].items())})")
+    obs = windows.val[:1].select(keys.OBS_HISTORY, keys.TASK)
+    latency = latency_by_prefix({name: (policy, tok, k) for name, k in zip(evals, prefixes, strict=True)}, obs,
+                                rounds=2 if args.quick else 5)
 
-    results = {"config": asdict(args), "expert_success": meta["expert_success"], "demos": str(demos_dir),
-               "tokenizer": {"kind": tok.kind, "num_tokens": tok.num_tokens, "mse_by_prefix": mse},
-               "wall_s": time.perf_counter() - start, "versions": meta["versions"]}
-    tmp = out / "results.json.tmp"
-    tmp.write_text(json.dumps(results, indent=2))
-    tmp.replace(out / "results.json")
-    print(f"results -> {out / 'results.json'}")
+    results = {
+        "success_by_prefix": {k: e["success"] for k, e in evals.items()},
+        "success_by_prefix_by_task": {k: e["success_by_task"] for k, e in evals.items()},
+        "latency_ms_by_prefix": latency,
+        "expert_success": meta["expert_success"],
+        "tokens_per_chunk": tok_summary["tokens_per_chunk"] if tok is not None else None,
+        "decode_failures": {k: e["decode_failures"] for k, e in evals.items()},
+        "eval_env_steps": sum(e["env_steps"] for e in evals.values()),
+        "tokenizer": tok_summary,
+        "wall_s": time.perf_counter() - start,
+        "config": asdict(args),
+        "versions": package_versions(),
+        "threads": {"torch": torch.get_num_threads(), "cpus": os.cpu_count()},
+    }
+    report.write_json(out / "results.json", results)
+    (out / "results.md").write_text(report.results_table(results))
+    report.plot_success_latency(results, out / "success_latency.png")
+    print(report.results_table(results))
+    print(f"results -> {out / 'results.json'} ({results['wall_s']:.0f} s)")
+    return results
 
 
 if __name__ == "__main__":

@@ -76,11 +76,37 @@ def test_benchmark_tokenizers_recipe(mw_demos_dir, tokenizer_files, tmp_path):
 
 def test_bc_oat_quick(tmp_path):
     out = tmp_path / "run"
-    run("recipes/bc_oat.py", "--quick", "--out", str(out), "--demos-dir", str(tmp_path / "demos"))
+    stdout = run("recipes/bc_oat.py", "--quick", "--out", str(out), "--demos-dir", str(tmp_path / "demos"))
     results = json.loads((out / "results.json").read_text())
-    assert results["expert_success"] and results["wall_s"] > 0
-    assert set(results["tokenizer"]["mse_by_prefix"]) == {"1", "2", "4", "8"}
-    assert (out / "tokenizer.pt").exists()
+    assert set(results["success_by_prefix"]) == {"1", "2", "4", "8"}
+    assert set(results["latency_ms_by_prefix"]) == {"1", "2", "4", "8"}
+    for k, success in results["success_by_prefix"].items():
+        assert 0.0 <= success <= 1.0
+        assert set(results["success_by_prefix_by_task"][k]) == set(results["expert_success"])
+        assert results["latency_ms_by_prefix"][k] > 0
+    assert results["tokens_per_chunk"] == 8 and results["wall_s"] > 0 and results["eval_env_steps"] > 0
+    assert results["config"]["tokenizer"] == "oat" and "torch" in results["versions"]
+    assert set(results["tokenizer"]["val_mse_by_prefix"]) == {"1", "2", "4", "8"}
+    for name in ("tokenizer.pt", "policy.pt", "success_latency.png", "results.md", "eval/k8.json"):
+        assert (out / name).exists(), name
+    assert "| k | success |" in stdout
+    # every stage's output exists: a rerun skips them all and reports the same evaluation
+    again = run("recipes/bc_oat.py", "--quick", "--out", str(out), "--demos-dir", str(tmp_path / "demos"))
+    assert "| k | success |" in again
+    assert json.loads((out / "results.json").read_text())["success_by_prefix"] == results["success_by_prefix"]
+
+
+def test_bc_oat_quick_continuous_baseline(tmp_path):
+    out = tmp_path / "none"
+    run("recipes/bc_oat.py", "--quick", "--tokenizer", "none", "--out", str(out), "--demos-dir", str(tmp_path / "d"))
+    results = json.loads((out / "results.json").read_text())
+    assert list(results["success_by_prefix"]) == ["chunk"] and results["tokens_per_chunk"] is None
+
+
+def test_bc_oat_rejects_unknown_tokenizer(tmp_path):
+    proc = subprocess.run([sys.executable, "recipes/bc_oat.py", "--tokenizer", "vq", "--out", str(tmp_path)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "--tokenizer must be one of" in proc.stderr
 
 
 def test_benchmark_oat_budget_recipe(mw_demos_dir, tmp_path):
@@ -91,3 +117,12 @@ def test_benchmark_oat_budget_recipe(mw_demos_dir, tmp_path):
     assert [c["step"] for c in curve] == [12, 24]
     assert curve[0]["train_seconds"] < curve[1]["train_seconds"]
     assert set(curve[-1]["mse_by_prefix"]) == {"1", "2", "4", "8"} and out.with_suffix(".png").exists()
+
+
+def test_benchmark_latency_recipe(tmp_path):
+    out = tmp_path / "latency.json"
+    stdout = run("recipes/benchmark_latency.py", "--rounds", "1", "--repeats", "2", "--out", str(out))
+    results = json.loads(out.read_text())
+    assert set(results["latency_ms"]) == {"oat1", "oat2", "oat4", "oat8", "bin"}
+    assert all(ms > 0 for ms in results["latency_ms"].values()) and results["tokens"] == {"oat": 8, "bin": 128}
+    assert "Bin / OAT8 latency ratio" in stdout

@@ -1,7 +1,8 @@
 """The one generic fit loop: AdamW, warm-up + cosine schedule, grad clipping, EMA weights, bf16 autocast,
 tqdm progress, a TorchRL logger, periodic atomic checkpoints and resume.
 
-A model trains if it has ``loss(batch) -> (loss, info)``; ``batches`` is any callable returning the next
+A model trains if it has ``loss(batch) -> (loss, info)`` or is a TorchRL ``LossModule`` (the sum of its
+``loss_*`` outputs is minimised); ``batches`` is any callable returning the next
 batch (e.g. a replay buffer's ``sample``). The EMA copy (``torch.optim.swa_utils.AveragedModel`` with the
 reference's power schedule) is what evaluation should use; :func:`fit` returns it.
 
@@ -35,6 +36,7 @@ from typing import Any
 import torch
 from torch import nn
 from torch.optim.swa_utils import AveragedModel
+from torchrl.objectives import LossModule
 from tqdm.auto import tqdm
 
 
@@ -119,7 +121,7 @@ def fit(
     """Train ``model`` in place on ``batches()``; returns its EMA (``AveragedModel``, in eval mode).
 
     Args:
-        model: has ``loss(batch) -> (loss tensor, dict of floats)``.
+        model: has ``loss(batch) -> (loss tensor, dict of floats)``, or is a TorchRL ``LossModule``.
         batches: returns the next training batch.
         cfg: the hyper-parameters.
         checkpoint: where to write the training state (model, EMA, optimiser, schedule, step, RNG).
@@ -164,7 +166,7 @@ def fit(
         tick = time.perf_counter()
         batch = batches()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            loss, info = model.loss(batch)
+            loss, info = _objective(model, batch)
         if not math.isfinite(loss.item()):
             raise FloatingPointError(f"{log_prefix}: loss became {loss.item()} at step {step}")
         optimizer.zero_grad(set_to_none=True)
@@ -195,6 +197,15 @@ def fit(
         _log_eval(evaluate, ema, logger, log_prefix, step, elapsed)
     model.eval()
     return ema.eval()
+
+
+def _objective(model: nn.Module, batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
+    """``model.loss(batch)``, or for a TorchRL ``LossModule`` the sum of its ``loss_*`` outputs."""
+    if isinstance(model, LossModule):
+        out = model(batch)
+        loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+        return loss, {k: float(v.detach()) for k, v in out.items() if v.numel() == 1}
+    return model.loss(batch)
 
 
 def _log_eval(evaluate, ema: AveragedModel, logger, prefix: str, step: int, elapsed: float) -> None:

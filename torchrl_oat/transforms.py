@@ -72,40 +72,59 @@ class OATTokenize(Transform):
     forward = _call
 
 
-class OATDetokenize(MultiAction):
-    """Decode ids to a chunk and execute its first ``num_exec`` actions in the base env.
+class ExecuteChunk(MultiAction):
+    """Execute the first ``num_exec`` actions of a raw chunk ``[*B, H, D]`` in the base env, as one decision.
+
+    The env path of continuous chunk policies (``--tokenizer none``) and the base of :class:`OATDetokenize`.
+    The chunk is clipped to the env's action bounds and cast to its dtype; one outer step is one decision:
+    its reward is the sum of the executed rewards, ``success`` is set if any executed step succeeded, and the
+    episode's ``done`` / ``truncated`` if it ended inside the chunk (the rest is then not executed).
 
     Args:
-        tokenizer: a :class:`~torchrl_oat.tokenizers.base.ChunkTokenizer` whose ``action_dim`` matches the env.
+        horizon: ``H``, actions per chunk.
+        action_dim: ``D``.
         num_exec: ``n``, the executed actions per decision (1 ≤ n ≤ H; the paper: 16 of 32).
-        tokens_key: where the policy writes the ids ``[*B, k]`` (1 ≤ k ≤ K for prefix-decodable tokenizers).
-        chunk_key: where the decoded chunk ``[*B, H, D]`` (raw units, clipped) is reported, in ``next``.
+        chunk_key: where the policy writes the raw chunk.
         action_key: the base env's action key.
 
     Append it to a single env; batch with ``SerialEnv`` / ``ParallelEnv`` over such envs.
+
+    Examples:
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> from torchrl_oat.envs import make_env
+        >>> env = make_env("metaworld", "box-close", seed=0).append_transform(ExecuteChunk(8, 4, num_exec=4))
+        >>> check_env_specs(env)
+        >>> td = env.rollout(2)                     # 2 decisions of 4 simulator steps each
+        >>> td["vla_action", "chunk"].shape, env.base_env.step_count
+        (torch.Size([2, 8, 4]), 8)
     """
 
-    def __init__(self, tokenizer: ChunkTokenizer, *, num_exec: int = 16, tokens_key=keys.ACTION_TOKENS_KEY,
-                 chunk_key=keys.ACTION_CHUNK_KEY, action_key=keys.ACTION):
-        if not 1 <= num_exec <= tokenizer.horizon:
-            raise ValueError(f"num_exec must be in [1, H={tokenizer.horizon}], got {num_exec}")
+    def __init__(self, horizon: int, action_dim: int, *, num_exec: int = 16, chunk_key=keys.ACTION_CHUNK_KEY,
+                 action_key=keys.ACTION):
+        if not 1 <= num_exec <= horizon:
+            raise ValueError(f"num_exec must be in [1, H={horizon}], got {num_exec}")
         # stack_rewards / stack_observations keep MultiAction's per-step records (self.rewards, self.obs),
         # which _step folds into one decision; the outer specs are left unstacked
         super().__init__(dim=1, stack_rewards=True, stack_observations=True, action_key=action_key,
                          chunk_key=EXEC_KEY)
-        self.tokenizer, self.num_exec = tokenizer, num_exec
-        self.tokens_key, self.chunk_key = tokens_key, chunk_key
+        self.horizon, self.action_dim, self.num_exec, self.input_key = horizon, action_dim, num_exec, chunk_key
+        self.report_key = None
+        """Where the executed chunk ``[*B, H, D]`` is reported in ``next`` (``None``: not reported)."""
         self._chunk: torch.Tensor | None = None
 
-    @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, **kwargs) -> OATDetokenize:
-        """Build the transform around a tokenizer saved with ``ChunkTokenizer.save``."""
-        return cls(load_tokenizer(path), **kwargs)
+    def _policy_action_spec(self):
+        """The spec of what the policy writes at ``input_key``."""
+        return Unbounded((self.horizon, self.action_dim), dtype=torch.float32)
 
-    @property
-    def decode_failures(self) -> int:
-        """Sequences that failed to decode (FAST; the robot held still for those chunks). 0 for the others."""
-        return getattr(self.tokenizer, "failures", 0)
+    def _raw_chunk(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The raw chunk ``[*B, H, D]`` to execute, read from what the policy wrote."""
+        chunk = tensordict.get(self.input_key, None)
+        if chunk is None:
+            raise KeyError(f"{type(self).__name__} expected a chunk at {self.input_key!r} before env.step")
+        if chunk.shape[-2:] != (self.horizon, self.action_dim) or not torch.isfinite(chunk).all():
+            raise ValueError(f"the chunk at {self.input_key!r} must be finite [*B, {self.horizon}, "
+                             f"{self.action_dim}], got {tuple(chunk.shape)}")
+        return chunk
 
     # -- specs ---------------------------------------------------------------------------------------
     def _base_action_spec(self):
@@ -113,41 +132,39 @@ class OATDetokenize(MultiAction):
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
         action = input_spec["full_action_spec"][self.in_keys_inv[0]]
-        if action.shape[-1] != self.tokenizer.action_dim:
-            raise ValueError(f"the tokenizer's action dim is {self.tokenizer.action_dim}, the env's action "
+        if action.shape[-1] != self.action_dim:
+            raise ValueError(f"the chunk's action dim is {self.action_dim}, the env's action "
                              f"{tuple(action.shape)}: they must match")
         if input_spec.ndim:
-            raise ValueError("append OATDetokenize to a single env, then batch with SerialEnv/ParallelEnv")
+            raise ValueError(f"append {type(self).__name__} to a single env, then batch with SerialEnv/ParallelEnv")
         input_spec = super().transform_input_spec(input_spec)
         actions = input_spec["full_action_spec"]
         del actions[EXEC_KEY]
-        actions[self.tokens_key] = Categorical(self.tokenizer.vocab_size, shape=(self.tokenizer.num_tokens,),
-                                               dtype=torch.long)
+        actions[self.input_key] = self._policy_action_spec()
         return input_spec
 
     def _transform_reward_spec(self, reward_spec, ndim):
         return reward_spec  # one summed reward per decision
 
     def _transform_observation_spec(self, observation_spec, ndim):
-        dtype = self.parent.full_action_spec[self.in_keys_inv[0]].dtype if self.parent is not None else None
-        observation_spec[self.chunk_key] = Unbounded((self.tokenizer.horizon, self.tokenizer.action_dim),
-                                                     dtype=dtype or torch.float32)
+        if self.report_key is not None:
+            dtype = self.parent.full_action_spec[self.in_keys_inv[0]].dtype if self.parent is not None else None
+            observation_spec[self.report_key] = Unbounded((self.horizon, self.action_dim),
+                                                          dtype=dtype or torch.float32)
         return observation_spec
 
     # -- env path ------------------------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        spec = self._base_action_spec()
-        tensordict_reset.set(self.chunk_key, torch.zeros(*tensordict_reset.batch_size, self.tokenizer.horizon,
-                                                         self.tokenizer.action_dim, dtype=spec.dtype))
+        if self.report_key is not None:
+            spec = self._base_action_spec()
+            tensordict_reset.set(self.report_key, torch.zeros(*tensordict_reset.batch_size, self.horizon,
+                                                              self.action_dim, dtype=spec.dtype))
         return tensordict_reset
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        ids = tensordict.get(self.tokens_key, None)
-        if ids is None:
-            raise KeyError(f"OATDetokenize expected ids at {self.tokens_key!r} before env.step")
         spec = self._base_action_spec()
         with torch.no_grad():
-            chunk = self.tokenizer.decode(ids)  # [*B, H, D], raw units; ValueError on bad ids
+            chunk = self._raw_chunk(tensordict)
         low, high = spec.space.low.to(chunk), spec.space.high.to(chunk)
         self._chunk = torch.maximum(torch.minimum(chunk, high), low).to(spec.dtype)
         tensordict.set(EXEC_KEY, self._chunk[..., : self.num_exec, :])
@@ -175,6 +192,53 @@ class OATDetokenize(MultiAction):
                 success.append(next_tensordict.get(keys.SUCCESS))
             if success:
                 next_tensordict.set(keys.SUCCESS, torch.stack(success).any(0))
-        if self._chunk is not None:
-            next_tensordict.set(self.chunk_key, self._chunk)
+        if self._chunk is not None and self.report_key is not None:
+            next_tensordict.set(self.report_key, self._chunk)
         return next_tensordict
+
+
+class OATDetokenize(ExecuteChunk):
+    """Decode ids to a chunk and execute its first ``num_exec`` actions in the base env.
+
+    Args:
+        tokenizer: a :class:`~torchrl_oat.tokenizers.base.ChunkTokenizer` whose ``action_dim`` matches the env.
+        num_exec: ``n``, the executed actions per decision (1 ≤ n ≤ H; the paper: 16 of 32).
+        num_tokens: ``k``, the ids per decision the action spec declares (default ``K``; 1 ≤ k ≤ K for
+            prefix-decodable tokenizers). Unbatched envs decode any valid ``k``; batched envs need the spec's.
+        tokens_key: where the policy writes the ids ``[*B, k]``.
+        chunk_key: where the decoded chunk ``[*B, H, D]`` (raw units, clipped) is reported, in ``next``.
+        action_key: the base env's action key.
+
+    Append it to a single env; batch with ``SerialEnv`` / ``ParallelEnv`` over such envs.
+    """
+
+    def __init__(self, tokenizer: ChunkTokenizer, *, num_exec: int = 16, num_tokens: int | None = None,
+                 tokens_key=keys.ACTION_TOKENS_KEY, chunk_key=keys.ACTION_CHUNK_KEY, action_key=keys.ACTION):
+        super().__init__(tokenizer.horizon, tokenizer.action_dim, num_exec=num_exec, chunk_key=tokens_key,
+                         action_key=action_key)
+        num_tokens = tokenizer.num_tokens if num_tokens is None else num_tokens
+        if num_tokens != tokenizer.num_tokens and not (tokenizer.prefix_decodable and 1 <= num_tokens):
+            raise ValueError(f"num_tokens={num_tokens}: {tokenizer.kind} takes exactly {tokenizer.num_tokens} ids")
+        if num_tokens > tokenizer.num_tokens:
+            raise ValueError(f"num_tokens={num_tokens} exceeds the tokenizer's K={tokenizer.num_tokens}")
+        self.tokenizer, self.tokens_key, self.chunk_key, self.num_tokens = tokenizer, tokens_key, chunk_key, num_tokens
+        self.report_key = chunk_key
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, **kwargs) -> OATDetokenize:
+        """Build the transform around a tokenizer saved with ``ChunkTokenizer.save``."""
+        return cls(load_tokenizer(path), **kwargs)
+
+    @property
+    def decode_failures(self) -> int:
+        """Sequences that failed to decode (FAST; the robot held still for those chunks). 0 for the others."""
+        return getattr(self.tokenizer, "failures", 0)
+
+    def _policy_action_spec(self):
+        return Categorical(self.tokenizer.vocab_size, shape=(self.num_tokens,), dtype=torch.long)
+
+    def _raw_chunk(self, tensordict: TensorDictBase) -> torch.Tensor:
+        ids = tensordict.get(self.tokens_key, None)
+        if ids is None:
+            raise KeyError(f"OATDetokenize expected ids at {self.tokens_key!r} before env.step")
+        return self.tokenizer.decode(ids)  # [*B, H, D], raw units; ValueError on bad ids

@@ -128,7 +128,15 @@ class DemoWindows:
             raise ValueError(f"split must be 'train' or 'val', got {split!r}")
         if windows.shape[0] == 0:
             raise ValueError(f"the {split} split has no windows")
-        buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(windows.shape[0]), sampler=RandomSampler(),
-                                        batch_size=batch_size, transform=transform)
-        buffer.extend(windows)
-        return buffer
+        return sample_buffer(windows, batch_size=batch_size, transform=transform)
+
+
+def sample_buffer(data: TensorDict, *, batch_size: int, transform: Transform | None = None) -> TensorDictReplayBuffer:
+    """A replay buffer holding ``data [N]`` in memory that samples ``batch_size`` random rows (with replacement).
+
+    Sampling draws from torch's global generator: seed it (``torch.manual_seed``) for reproducible batches.
+    """
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(data.shape[0]), sampler=RandomSampler(),
+                                    batch_size=batch_size, transform=transform)
+    buffer.extend(data)
+    return buffer

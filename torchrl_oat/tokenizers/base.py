@@ -35,6 +35,8 @@ class ChunkTokenizer(nn.Module):
 
     kind: ClassVar[str]
     prefix_decodable: ClassVar[bool] = False
+    variable_length: ClassVar[bool] = False
+    """Whether sequences may end before ``K`` ids (the rest is padding); a policy then needs an end id."""
     learned: ClassVar[bool] = False
     """Whether the tokenizer has weights trained by gradient descent (see :mod:`torchrl_oat.training`)."""
 

@@ -58,6 +58,7 @@ class FASTTokenizer(ChunkTokenizer):
     """
 
     kind = "fast"
+    variable_length = True
 
     def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, *, scale: float = 10.0,
                  bpe_vocab: int = 1024, min_frequency: int = 2, strict: bool = False):

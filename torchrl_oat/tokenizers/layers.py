@@ -2,8 +2,9 @@
 
 Written out rather than taken from ``nn.TransformerEncoderLayer`` for two measured CPU reasons (FACTS §6):
 the backward pass of ``F.scaled_dot_product_attention`` is very slow under bf16 autocast on this CPU, so
-attention is spelled out (matmul, softmax, matmul); and dropout's per-element random numbers cost 30-40% of a
-step, so dropout here draws one Bernoulli per (sample, token) row (``RowDropout``) — and is 0 by default.
+attention is spelled out (matmul, softmax, matmul) when gradients flow (SDPA serves inference); and
+dropout's per-element random numbers cost 30-40% of a step, so dropout here draws one Bernoulli per
+(sample, token) row (``RowDropout``) — and is 0 by default.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -66,6 +68,9 @@ class Attention(nn.Module):
             S = context.shape[1]
             q = self.q(x).view(B, T, h, d // h).transpose(1, 2)  # [B, h, T, d/h]
             k, v = self.kv(context).view(B, S, 2, h, d // h).permute(2, 0, 3, 1, 4)  # 2 x [B, h, S, d/h]
+        if not torch.is_grad_enabled():  # inference: SDPA's forward is fast, and one op instead of four
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=None if mask is None else mask.to(q.dtype))
+            return self.out(y.transpose(1, 2).reshape(B, T, d))
         att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(d // h))  # [B, h, T, S]
         if mask is not None:
             att = att + mask.to(att.dtype)

@@ -1,0 +1,156 @@
+"""TokenPolicy: shapes for every tokenizer, KV cache, exploration modes, log-probs, special ids; TokenBCLoss."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_oat import keys
+from torchrl_oat.normalize import ActionNormalizer
+from torchrl_oat.objectives import IGNORE, TokenBCLoss, token_targets
+from torchrl_oat.policy import LOG_PROB_KEY, PAD, TOKEN_LOG_PROB_KEY, TokenPolicy
+from torchrl_oat.tokenizers.factory import build_tokenizer
+from torchrl_oat.training import TrainConfig, fit
+
+O, T = 6, 3
+
+
+def obs(batch=4, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict({keys.OBS_HISTORY: torch.randn(batch, 2, O, generator=g),
+                       keys.TASK: torch.eye(T)[torch.arange(batch) % T]}, [batch])
+
+
+def small(vocab=50, K=8, **kw):
+    torch.manual_seed(0)
+    return TokenPolicy(obs_dim=O, num_tasks=T, vocab_size=vocab, num_tokens=K, width=32, depth=2, **kw).eval()
+
+
+@pytest.mark.parametrize("kind", ["oat", "oatx", "quest", "bin", "fast"])
+def test_shapes_for_every_tokenizer(kind):
+    norm = ActionNormalizer(-torch.ones(2), torch.ones(2))
+    tok = build_tokenizer(kind, norm, 8, **({"width": 32} if kind in ("oat", "oatx", "quest") else {}))
+    tok.fit(torch.cumsum(torch.randn(64, 8, 2) * 0.1, 1).clamp(-1, 1))
+    policy = TokenPolicy(obs_dim=O, num_tasks=T, vocab_size=tok.vocab_size, num_tokens=tok.num_tokens,
+                         variable_length=tok.variable_length, width=32, depth=1)
+    out = policy(obs(5))
+    ids = out[keys.ACTION_TOKENS_KEY]
+    assert ids.shape == (5, tok.num_tokens) and ids.dtype == torch.long
+    assert out[TOKEN_LOG_PROB_KEY].shape == (5, tok.num_tokens) and out[LOG_PROB_KEY].shape == (5,)
+    assert tok.decode(ids).shape == (5, 8, 2)  # every emitted sequence is a valid tokenizer input
+
+
+def test_kv_cache_matches_uncached_sampling():
+    policy = small()
+    for greedy in (False, True):
+        torch.manual_seed(3)
+        cached = policy.sample(obs(), greedy=greedy)
+        torch.manual_seed(3)
+        uncached = policy.sample(obs(), greedy=greedy, use_cache=False)
+        assert torch.equal(cached[0], uncached[0])
+        torch.testing.assert_close(cached[1], uncached[1], atol=1e-5, rtol=1e-5)
+
+
+def test_deterministic_mode_is_reproducible_and_greedy():
+    policy = small()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        a = policy(obs())[keys.ACTION_TOKENS_KEY]
+        torch.manual_seed(123)
+        b = policy(obs())[keys.ACTION_TOKENS_KEY]
+    assert torch.equal(a, b)
+    logits = policy.logits(obs().set(keys.ACTION_TOKENS_KEY, a))
+    assert torch.equal(logits.argmax(-1), a)  # each id is the argmax given the ids before it
+
+
+def test_random_mode_samples_and_is_seeded():
+    policy = small(top_k=0, temperature=2.0)
+    with set_exploration_type(ExplorationType.RANDOM):
+        torch.manual_seed(0)
+        a = policy(obs(16))[keys.ACTION_TOKENS_KEY]
+        torch.manual_seed(0)
+        b = policy(obs(16))[keys.ACTION_TOKENS_KEY]
+        c = policy(obs(16))[keys.ACTION_TOKENS_KEY]
+    assert torch.equal(a, b) and not torch.equal(a, c)
+
+
+@pytest.mark.parametrize("variable_length", [False, True])
+def test_sampled_log_prob_equals_get_dist(variable_length):
+    policy = small(variable_length=variable_length)
+    if variable_length:  # make EOS likely so that sequences end early
+        with torch.no_grad():
+            policy.embed.weight[policy.eos] *= 40
+    torch.manual_seed(1)
+    out = policy(obs(32), num_tokens=6)
+    dist = policy.get_dist(out)
+    lp = dist.log_prob(out[keys.ACTION_TOKENS_KEY])
+    torch.testing.assert_close(lp, out[TOKEN_LOG_PROB_KEY], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(lp.sum(-1), out[LOG_PROB_KEY], atol=1e-5, rtol=1e-5)
+    if variable_length:
+        assert (out[keys.ACTION_TOKENS_KEY] == PAD).any()
+
+
+def test_special_ids_are_never_emitted():
+    policy = small(vocab=20, top_k=0, temperature=5.0, variable_length=True)
+    with torch.no_grad():  # a BOS-like input row that would dominate a head that scored it
+        policy.embed.weight[policy.bos] = 100.0
+    ids = policy(obs(256), num_tokens=8)[keys.ACTION_TOKENS_KEY]
+    valid = ids[ids != PAD]
+    assert valid.min() >= 0 and valid.max() < 20  # neither BOS (21) nor EOS (20) is written
+    pad = ids == PAD
+    assert not (pad[:, :-1] & ~pad[:, 1:]).any()  # PAD only as a suffix
+
+
+def test_prefix_lengths_and_bad_input():
+    policy = small()
+    assert policy(obs(), num_tokens=3)[keys.ACTION_TOKENS_KEY].shape == (4, 3)
+    policy.default_num_tokens = 2
+    assert policy(obs())[keys.ACTION_TOKENS_KEY].shape == (4, 2)
+    with pytest.raises(ValueError, match="num_tokens"):
+        policy(obs(), num_tokens=9)
+    with pytest.raises(ValueError, match="observation_history"):
+        policy(TensorDict({keys.OBS_HISTORY: torch.zeros(2, 3, O), keys.TASK: torch.zeros(2, T)}, [2]))
+    with pytest.raises(ValueError, match="temperature"):
+        small(temperature=0.0)
+
+
+def test_save_load_roundtrip(tmp_path):
+    policy = small()
+    policy.encoder.normalizer.low.fill_(-3.0)
+    policy.save(tmp_path / "p.pt")
+    again = TokenPolicy.load(tmp_path / "p.pt")
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        assert torch.equal(policy(obs())[keys.ACTION_TOKENS_KEY], again(obs())[keys.ACTION_TOKENS_KEY])
+    assert again.encoder.normalizer.low[0] == -3.0
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="checkpoint"):
+        TokenPolicy.load(tmp_path / "bad.pt")
+
+
+def test_token_targets_mark_the_end_and_ignore_the_rest():
+    ids = torch.tensor([[1, 2, 3], [4, PAD, PAD]])
+    assert token_targets(ids, eos=9).tolist() == [[1, 2, 3], [4, 9, IGNORE]]
+    with pytest.raises(ValueError, match="EOS"):
+        token_targets(ids, eos=None)
+
+
+def test_token_bc_loss_decreases_on_a_fixed_batch():
+    policy = small(vocab=30, K=4).train()
+    g = torch.Generator().manual_seed(0)
+    batch = obs(16).set(keys.ACTION_TOKENS_KEY, torch.randint(0, 30, (16, 4), generator=g))
+    loss = TokenBCLoss(policy)
+    assert set(loss.in_keys) >= {keys.ACTION_TOKENS_KEY, keys.OBS_HISTORY, keys.TASK}
+    before = loss(batch)["loss_token_ce"].item()
+    fit(loss, lambda: batch, TrainConfig(steps=60, lr=3e-3, warmup=5, progress=False, bf16=False))
+    after = loss(batch)
+    assert after["loss_token_ce"].item() < 0.5 * before
+    assert after["token_accuracy"].item() > 0.5
+
+
+def test_token_bc_loss_ignores_padding():
+    policy = small(vocab=30, K=4, variable_length=True)
+    batch = obs(2).set(keys.ACTION_TOKENS_KEY, torch.tensor([[1, 2, PAD, PAD], [3, PAD, PAD, PAD]]))
+    loss = TokenBCLoss(policy)(batch)["loss_token_ce"]
+    logits = policy.teacher_forced(batch)
+    targets = torch.tensor([1, 2, 30, 3, 30])  # EOS = 30 once per sequence, nothing after
+    rows = logits[[0, 0, 0, 1, 1], [0, 1, 2, 0, 1]]
+    torch.testing.assert_close(loss, torch.nn.functional.cross_entropy(rows, targets))

@@ -1,0 +1,123 @@
+"""Behaviour cloning from demo windows: build a policy for a tokenizer, make its data, train it.
+
+``train_policy(windows, tokenizer)`` builds a :class:`~torchrl_oat.policy.TokenPolicy` sized for the
+tokenizer (or, with ``tokenizer=None``, the continuous :class:`~torchrl_oat.chunk_policy.ChunkPolicy`),
+tokenizes the train windows once with :class:`~torchrl_oat.transforms.OATTokenize`, and trains it with
+:class:`~torchrl_oat.objectives.TokenBCLoss` (TorchRL's ``BCLoss`` with MSE for the continuous baseline)
+in the package's one fit loop; it returns the EMA weights.
+
+Examples:
+    >>> import tempfile, pathlib
+    >>> from torchrl_oat.demos import generate_demos
+    >>> from torchrl_oat.tokenizers.factory import train_tokenizer
+    >>> from torchrl_oat.training import TrainConfig
+    >>> from torchrl_oat.windows import DemoWindows
+    >>> demos = generate_demos("metaworld", "coffee-pull", episodes=2, progress=False,
+    ...                        out=pathlib.Path(tempfile.mkdtemp()) / "d")
+    >>> windows = DemoWindows(demos)
+    >>> tok = train_tokenizer("bin", windows)
+    >>> policy = train_policy(windows, tok, cfg=TrainConfig(steps=3, warmup=1, progress=False), width=32, depth=1)
+    >>> type(policy).__name__, policy.num_tokens
+    ('TokenPolicy', 128)
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+from torchrl.objectives import BCLoss
+
+from torchrl_oat import keys
+from torchrl_oat.chunk_policy import NORMALIZED_CHUNK_KEY, ChunkPolicy
+from torchrl_oat.normalize import ActionNormalizer
+from torchrl_oat.objectives import TokenBCLoss
+from torchrl_oat.policy import TokenPolicy
+from torchrl_oat.tokenizers.base import ChunkTokenizer
+from torchrl_oat.training import TrainConfig, ema_model, fit
+from torchrl_oat.transforms import OATTokenize
+from torchrl_oat.windows import DemoWindows, sample_buffer
+
+POLICY_DEFAULTS: dict[str, Any] = {"width": 128, "depth": 4, "heads": 4}
+"""The paper's policy shape (4 layers, 4 heads, tied head) at width 128: a decision at batch 1 is latency-bound
+by per-op overhead and by weights leaving the cache (width 256 fp32 GEMVs stream 14 MB per token here)."""
+TRAIN_DEFAULTS: dict[str, Any] = {"steps": 1500, "lr": 1e-3, "warmup": 100, "weight_decay": 1e-4}
+BATCH_SIZE = 256
+ENCODE_BATCH = 4096
+
+
+def build_policy(windows: DemoWindows, tokenizer: ChunkTokenizer | None, **overrides) -> TokenPolicy | ChunkPolicy:
+    """A fresh policy for ``tokenizer``'s ids (``None``: a continuous chunk policy), with the train windows'
+    observation statistics inside."""
+    obs = windows.train[keys.OBS_HISTORY]  # [N, To, O]
+    obs_normalizer = ActionNormalizer.fit(obs.reshape(-1, obs.shape[-1]))
+    sizes = {"obs_dim": obs.shape[-1], "num_tasks": windows.train[keys.TASK].shape[-1], "obs_horizon": obs.shape[1],
+             "obs_normalizer": obs_normalizer}
+    if tokenizer is None:
+        width = overrides.get("width", POLICY_DEFAULTS["width"])
+        return ChunkPolicy(**sizes, action_normalizer=ActionNormalizer.fit(windows.train_actions),
+                           horizon=windows.horizon, width=width)
+    return TokenPolicy(**sizes, vocab_size=tokenizer.vocab_size, num_tokens=tokenizer.num_tokens,
+                       variable_length=tokenizer.variable_length, **{**POLICY_DEFAULTS, **overrides})
+
+
+def bc_data(windows: DemoWindows, tokenizer: ChunkTokenizer | None, split: str = "train") -> TensorDict:
+    """The windows of ``split`` with their BC targets: ids at ``("vla_action", "tokens")`` (tokenized once,
+    in batches), or for ``tokenizer=None`` the normalised chunk at ``("vla_action", "chunk_normalized")``."""
+    data = {"train": windows.train, "val": windows.val}[split].select(keys.OBS_HISTORY, keys.TASK,
+                                                                      keys.ACTION_CHUNK_KEY)
+    if tokenizer is None:
+        normalizer = ActionNormalizer.fit(windows.train_actions)
+        data.set(NORMALIZED_CHUNK_KEY, normalizer.normalize(data.get(keys.ACTION_CHUNK_KEY)))
+        return data
+    tokenize = OATTokenize(tokenizer)
+    return torch.cat([tokenize(part) for part in data.split(ENCODE_BATCH)])
+
+
+def bc_loss(policy: TokenPolicy | ChunkPolicy):
+    """The BC objective of ``policy``: token cross-entropy, or MSE on the normalised chunk."""
+    if isinstance(policy, TokenPolicy):
+        return TokenBCLoss(policy)
+    loss = BCLoss(policy, loss_function="mse")
+    loss.set_keys(action=NORMALIZED_CHUNK_KEY)
+    return loss
+
+
+def train_policy(
+    windows: DemoWindows,
+    tokenizer: ChunkTokenizer | None,
+    *,
+    cfg: TrainConfig | None = None,
+    batch_size: int = BATCH_SIZE,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
+    logger=None,
+    **policy_overrides,
+) -> TokenPolicy | ChunkPolicy:
+    """Build and behaviour-clone a policy on ``windows``' train split; returns its EMA weights, in eval mode.
+
+    Args:
+        windows: the demo windows.
+        tokenizer: the trained tokenizer whose ids the policy writes (``None``: the continuous baseline).
+        cfg: training hyper-parameters (default ``TrainConfig(**TRAIN_DEFAULTS)``).
+        batch_size: windows per step.
+        checkpoint, resume, logger: see :func:`torchrl_oat.training.fit`.
+        **policy_overrides: :class:`TokenPolicy` arguments (``width``, ``depth``, ``top_k``...).
+    """
+    policy = build_policy(windows, tokenizer, **policy_overrides)
+    buffer = sample_buffer(bc_data(windows, tokenizer), batch_size=batch_size)
+    val = bc_data(windows, tokenizer, "val")[:2048] if windows.val.shape[0] else None
+    loss = bc_loss(policy)
+
+    def evaluate(ema_loss, step, seconds):
+        return {} if val is None else {k: float(v) for k, v in ema_loss(val.clone()).items()}
+
+    ema = fit(loss, buffer.sample, cfg or TrainConfig(**TRAIN_DEFAULTS), checkpoint=checkpoint, resume=resume,
+              logger=logger, log_prefix="policy", evaluate=evaluate, eval_every=500)
+    trained = ema_model(ema)
+    params = getattr(trained, "actor_network_params", None)  # TorchRL's functional losses (BCLoss) hold the
+    if params is not None:  # trained weights apart from the module: write them back into it
+        params.detach().to_module(trained.actor_network, inplace=True)
+    return trained.actor_network.eval()

@@ -1,0 +1,359 @@
+"""``TokenPolicy``: an autoregressive actor that writes action-token ids for any :class:`ChunkTokenizer`.
+
+An observation encoder (an MLP over each step of the history ``[To, O]`` together with the task one-hot)
+gives ``To`` memory vectors; a GPT-style decoder over ``[BOS, t1 .. tK]`` (pre-LayerNorm, causal self-attention,
+cross-attention to the memory, GELU feed-forward, an output head tied to the token embedding) predicts the
+next id. At inference the ids are sampled one by one with a KV cache: the memory's keys and values are
+projected once per decision and each new token only attends to the cached ones.
+
+Vocabulary: the tokenizer's ``V`` ids, plus an end-of-sequence id ``EOS = V`` for variable-length
+tokenizers (FAST), plus ``BOS``, which is an input only — the head never scores it, so it is never emitted.
+A variable-length sequence ends at ``EOS``; the ids after it are written as the tokenizer's ``PAD`` (-1).
+
+Under TorchRL's ``DETERMINISTIC`` / ``MODE`` exploration the policy takes the argmax; otherwise (``RANDOM``,
+or nothing set) it samples from ``softmax(logits / temperature)`` restricted to the ``top_k`` best ids, as
+the paper does. :meth:`TokenPolicy.get_dist` gives the teacher-forced distribution over stored ids with
+the same temperature and top-k, so its log-prob of sampled ids equals the one recorded at sampling.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+    >>> policy = TokenPolicy(obs_dim=5, num_tasks=2, vocab_size=1000, num_tokens=8, width=32, depth=1)
+    >>> td = TensorDict({"observation_history": torch.randn(3, 2, 5), "task": torch.eye(2)[[0, 1, 1]]}, [3])
+    >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
+    ...     out = policy(td, num_tokens=2)
+    >>> out["vla_action", "tokens"].shape, out["action_log_prob"].shape
+    (torch.Size([3, 2]), torch.Size([3]))
+    >>> torch.allclose(policy.get_dist(out).log_prob(out["vla_action", "tokens"]).sum(-1), out["action_log_prob"])
+    True
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+from torchrl_oat import keys
+from torchrl_oat.normalize import ActionNormalizer
+from torchrl_oat.tokenizers.layers import RowDropout
+
+TOKEN_LOG_PROB_KEY = ("vla_action", "token_log_prob")
+"""Per-token log-probabilities ``[*B, k]`` of the ids the policy wrote (0 after a sequence's end)."""
+LOG_PROB_KEY = "action_log_prob"
+"""Their sum ``[*B]``: the log-probability of the whole id sequence (TorchRL's default log-prob key)."""
+PAD = -1
+"""The id written after a variable-length sequence's end (the FAST tokenizer's padding id)."""
+FILE_FORMAT = "torchrl_oat.policy/1"
+
+
+class ObsEncoder(nn.Module):
+    """Observation history + task → ``To`` memory vectors for the decoder's cross-attention.
+
+    Each history step is normalised (min/max statistics of the demos, saved with the policy), concatenated
+    with the task one-hot and passed through a two-layer MLP; a learned embedding marks its time step.
+
+    Shape:
+        - obs: ``[B, To, O]``, task: ``[B, T]`` → memory ``[B, To, d]``.
+    """
+
+    def __init__(self, obs_normalizer: ActionNormalizer, num_tasks: int, obs_horizon: int, dim: int):
+        super().__init__()
+        self.normalizer = obs_normalizer
+        self.mlp = nn.Sequential(nn.Linear(obs_normalizer.action_dim + num_tasks, dim), nn.GELU(),
+                                 nn.Linear(dim, dim))
+        self.time = nn.Parameter(torch.randn(obs_horizon, dim) * 0.02)  # [To, d]
+
+    def forward(self, obs: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+        B, To, _ = obs.shape
+        x = torch.cat([self.normalizer.normalize(obs), task[:, None].expand(B, To, -1)], dim=-1)  # [B, To, O + T]
+        return self.mlp(x) + self.time
+
+
+class DecoderBlock(nn.Module):
+    """Pre-norm block: causal self-attention, cross-attention to the memory, GELU feed-forward.
+
+    ``forward`` runs a whole sequence (training, uncached sampling) with attention written out (SDPA's bf16
+    backward is slow on CPUs, FACTS §6). :meth:`step` runs one new position against a KV cache, calling
+    the functional ops on the weights directly: at batch 1 a decision is hundreds of tiny ops, and module
+    calls and extra reshapes are a measurable part of its latency. LayerNorm (not RMSNorm): on this CPU
+    ``layer_norm`` is 2.5x faster than ``rms_norm`` at width 128.
+    """
+
+    def __init__(self, dim: int, heads: int, dropout: float = 0.0):
+        super().__init__()
+        if dim % heads:
+            raise ValueError(f"width {dim} is not divisible by {heads} heads")
+        self.heads = heads
+        self.drop = RowDropout(dropout)
+        self.norm1, self.norm2, self.norm3 = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.qkv, self.proj = nn.Linear(dim, 3 * dim), nn.Linear(dim, dim)
+        self.q, self.cross_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.fc1, self.fc2 = nn.Linear(dim, 4 * dim), nn.Linear(4 * dim, dim)
+
+    def forward(self, x: torch.Tensor, mk: torch.Tensor, mv: torch.Tensor, causal: torch.Tensor) -> torch.Tensor:
+        """``x [B, T, d]``, memory keys/values ``[B, h, M, d/h]``, additive ``causal [T, T]`` → ``[B, T, d]``."""
+        B, T, d = x.shape
+        h = self.heads
+        scale = 1.0 / math.sqrt(d // h)
+        q, k, v = self.qkv(self.norm1(x)).view(B, T, 3, h, d // h).permute(2, 0, 3, 1, 4)  # 3 x [B, h, T, d/h]
+        att = ((q @ k.transpose(-2, -1)) * scale + causal.to(q.dtype)).softmax(-1)  # [B, h, T, T]
+        x = x + self.drop(self.proj((att @ v).transpose(1, 2).reshape(B, T, d)))
+        q = self.q(self.norm2(x)).view(B, T, h, d // h).transpose(1, 2)  # [B, h, T, d/h]
+        att = ((q @ mk.transpose(-2, -1)) * scale).softmax(-1)  # [B, h, T, M]
+        x = x + self.drop(self.cross_proj((att @ mv).transpose(1, 2).reshape(B, T, d)))
+        return x + self.drop(self.fc2(F.gelu(self.fc1(self.norm3(x)), approximate="tanh")))
+
+    def step(self, x: torch.Tensor, mk: torch.Tensor, mv: torch.Tensor, cache: torch.Tensor,
+             pos: int) -> torch.Tensor:
+        """One position ``x [B, 1, d]`` at index ``pos``; writes its keys/values into ``cache [2, B, h, L, d/h]``."""
+        B, _, d = x.shape
+        h = self.heads
+        q, k, v = F.linear(F.layer_norm(x, (d,), self.norm1.weight, self.norm1.bias), self.qkv.weight,
+                           self.qkv.bias).view(B, 3, h, 1, d // h).unbind(1)  # 3 x [B, h, 1, d/h]
+        cache[0, :, :, pos : pos + 1] = k
+        cache[1, :, :, pos : pos + 1] = v
+        y = F.scaled_dot_product_attention(q, cache[0, :, :, : pos + 1], cache[1, :, :, : pos + 1])  # [B, h, 1, d/h]
+        x = x + F.linear(y.view(B, 1, d), self.proj.weight, self.proj.bias)  # one position: [B, h, 1, e] is [B, 1, d]
+        q = F.linear(F.layer_norm(x, (d,), self.norm2.weight, self.norm2.bias), self.q.weight,
+                     self.q.bias).view(B, h, 1, d // h)
+        y = F.scaled_dot_product_attention(q, mk, mv)  # [B, h, 1, d/h]
+        x = x + F.linear(y.view(B, 1, d), self.cross_proj.weight, self.cross_proj.bias)
+        y = F.linear(F.layer_norm(x, (d,), self.norm3.weight, self.norm3.bias), self.fc1.weight, self.fc1.bias)
+        return x + F.linear(F.gelu(y, approximate="tanh"), self.fc2.weight, self.fc2.bias)
+
+
+class TokenDist(torch.distributions.Categorical):
+    """Per-position categorical over the policy's output ids ``[*B, k]`` that understands ``PAD`` suffixes.
+
+    ``log_prob(ids)`` scores the first ``PAD`` of a sequence as its ``EOS`` and every later position as 0
+    (log 1): the sequence has ended. Fixed-length tokenizers never write ``PAD``.
+    """
+
+    def __init__(self, logits: torch.Tensor, eos: int | None):
+        super().__init__(logits=logits)
+        self.eos = eos
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        pad = value == PAD
+        if self.eos is None or not pad.any():
+            return super().log_prob(value)
+        after = torch.cat([torch.zeros_like(pad[..., :1]), pad[..., :-1]], dim=-1)  # a PAD precedes
+        lp = super().log_prob(torch.where(pad, self.eos, value))
+        return lp.masked_fill(after, 0.0)
+
+
+class TokenPolicy(TensorDictModuleBase):
+    """Observation history → action-token ids, sampled autoregressively with a KV cache.
+
+    Args:
+        obs_dim: ``O``.
+        num_tasks: ``T``, the size of the task one-hot.
+        vocab_size: ``V`` of the tokenizer (ids ``0..V-1``).
+        num_tokens: ``K``, the (maximum) ids per chunk.
+        variable_length: the tokenizer's sequences end early (FAST): add ``EOS``, write ``PAD`` after it.
+        obs_horizon: ``To``.
+        obs_normalizer: min/max statistics of the observations (default: identity on [-1, 1]).
+        width, depth, heads: decoder size (``d``, layers, attention heads).
+        dropout: residual dropout in training (one draw per token row).
+        temperature, top_k: sampling options (top_k 0 = the whole vocabulary).
+
+    Shape:
+        - in: ``observation_history [*B, To, O]``, ``task [*B, T]``.
+        - out: ``("vla_action", "tokens") [*B, k]`` long, ``("vla_action", "token_log_prob") [*B, k]``,
+          ``action_log_prob [*B]``.
+    """
+
+    def __init__(self, obs_dim: int, num_tasks: int, vocab_size: int, num_tokens: int, *,
+                 variable_length: bool = False, obs_horizon: int = 2, obs_normalizer: ActionNormalizer | None = None,
+                 width: int = 256, depth: int = 4, heads: int = 4, dropout: float = 0.0, temperature: float = 1.0,
+                 top_k: int = 10):
+        super().__init__()
+        if temperature <= 0:
+            raise ValueError(f"temperature must be > 0, got {temperature}")
+        self.config = {"obs_dim": obs_dim, "num_tasks": num_tasks, "vocab_size": vocab_size,
+                       "num_tokens": num_tokens, "variable_length": variable_length, "obs_horizon": obs_horizon,
+                       "width": width, "depth": depth, "heads": heads, "dropout": dropout, "temperature": temperature,
+                       "top_k": top_k}
+        self.in_keys = [keys.OBS_HISTORY, keys.TASK]
+        self.out_keys = [keys.ACTION_TOKENS_KEY, TOKEN_LOG_PROB_KEY, LOG_PROB_KEY]
+        self.num_tokens, self.obs_horizon, self.temperature, self.top_k = num_tokens, obs_horizon, temperature, top_k
+        self.default_num_tokens = num_tokens
+        """``k`` used by ``forward`` when none is passed (set it to act with a prefix)."""
+        self.eos = vocab_size if variable_length else None
+        self.num_outputs = vocab_size + int(variable_length)  # ids the head scores
+        self.bos = self.num_outputs  # input only
+        normalizer = obs_normalizer or ActionNormalizer(-torch.ones(obs_dim), torch.ones(obs_dim))
+        self.encoder = ObsEncoder(normalizer, num_tasks, obs_horizon, width)
+        self.embed = nn.Embedding(self.num_outputs + 1, width)
+        self.pos = nn.Parameter(torch.randn(num_tokens, width) * 0.02)  # [K, d]
+        self.blocks = nn.ModuleList(DecoderBlock(width, heads, dropout) for _ in range(depth))
+        self.memory_kv = nn.Linear(width, 2 * depth * width)  # every layer's cross keys/values in one matmul
+        self.norm = nn.LayerNorm(width)
+        nn.init.normal_(self.embed.weight, std=0.02)
+        causal = torch.zeros(num_tokens, num_tokens).masked_fill(
+            ~torch.ones(num_tokens, num_tokens, dtype=torch.bool).tril(), float("-inf"))
+        self.register_buffer("causal", causal, persistent=False)  # [K, K] additive
+
+    # -- pieces --------------------------------------------------------------------------------------
+    def _memory(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cross-attention keys and values of every layer: 2 x ``[L, B, h, To, d/h]``."""
+        obs, task = td.get(keys.OBS_HISTORY), td.get(keys.TASK)
+        if obs.shape[-2:] != (self.obs_horizon, self.config["obs_dim"]):
+            raise ValueError(f"{keys.OBS_HISTORY} must be [*B, To={self.obs_horizon}, O={self.config['obs_dim']}], "
+                             f"got {tuple(obs.shape)}")
+        memory = self.encoder(obs.reshape(-1, *obs.shape[-2:]), task.reshape(-1, task.shape[-1]))  # [B, To, d]
+        B, M, d = memory.shape
+        h = self.blocks[0].heads
+        kv = self.memory_kv(memory).view(B, M, 2, len(self.blocks), h, d // h)
+        return kv.permute(2, 3, 0, 4, 1, 5).unbind(0)  # 2 x [L, B, h, To, d/h]
+
+    def _logits(self, x: torch.Tensor) -> torch.Tensor:
+        """Final hidden states ``[B, T, d]`` → temperature-scaled logits ``[B, T, V_out]`` (tied head)."""
+        return F.linear(self.norm(x), self.embed.weight[: self.num_outputs]) / self.temperature
+
+    def _truncate(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The ``top_k`` best logits and their ids (``None``: the whole vocabulary)."""
+        if 0 < self.top_k < self.num_outputs:
+            return logits.topk(self.top_k, dim=-1)
+        return logits, None
+
+    def _inputs(self, ids: torch.Tensor) -> torch.Tensor:
+        """Stored ids ``[B, k]`` → decoder inputs ``[BOS, t1 .. t_{k-1}]`` ``[B, k]`` (PAD read as EOS)."""
+        ids = torch.where(ids == PAD, self.eos if self.eos is not None else 0, ids)
+        return torch.cat([torch.full_like(ids[:, :1], self.bos), ids[:, :-1]], dim=1)
+
+    def teacher_forced(self, td: TensorDictBase, ids: torch.Tensor | None = None) -> torch.Tensor:
+        """Raw logits ``[*B, k, V_out]`` (no temperature, no top-k: what BC trains) for the ids at
+        ``("vla_action", "tokens")`` (or ``ids``), each position conditioned on the ids before it."""
+        ids = td.get(keys.ACTION_TOKENS_KEY) if ids is None else ids
+        batch, k = ids.shape[:-1], ids.shape[-1]
+        if not 1 <= k <= self.num_tokens:
+            raise ValueError(f"the policy scores 1 to {self.num_tokens} ids per chunk, got {k}")
+        mk, mv = self._memory(td)
+        x = self.embed(self._inputs(ids.reshape(-1, k))) + self.pos[:k]  # [B, k, d]
+        for i, block in enumerate(self.blocks):
+            x = block(x, mk[i], mv[i], self.causal[:k, :k])
+        return F.linear(self.norm(x), self.embed.weight[: self.num_outputs]).reshape(*batch, k, -1)
+
+    def logits(self, td: TensorDictBase, ids: torch.Tensor | None = None) -> torch.Tensor:
+        """Teacher-forced logits as sampling sees them: temperature-scaled, ``-inf`` outside the top k."""
+        logits = self.teacher_forced(td, ids) / self.temperature
+        values, index = self._truncate(logits)
+        if index is not None:
+            logits = torch.full_like(logits, float("-inf")).scatter(-1, index, values)
+        return logits
+
+    def get_dist(self, td: TensorDictBase) -> TokenDist:
+        """The teacher-forced distribution over the stored ids (one categorical per position)."""
+        return TokenDist(self.logits(td), self.eos)
+
+    # -- sampling ------------------------------------------------------------------------------------
+    def _pick(self, logits: torch.Tensor, greedy: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """Logits ``[B, V_out]`` → (ids ``[B]``, their log-probabilities ``[B]``) under the top-k truncation."""
+        values, index = self._truncate(logits.float())
+        logp = values.log_softmax(-1)
+        choice = logp.argmax(-1, keepdim=True) if greedy else torch.multinomial(logp.exp(), 1)  # [B, 1]
+        ids = choice if index is None else index.gather(-1, choice)
+        return ids.squeeze(-1), logp.gather(-1, choice).squeeze(-1)
+
+    @torch.no_grad()
+    def sample(self, td: TensorDictBase, num_tokens: int | None = None, *, greedy: bool | None = None,
+               use_cache: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sample ``k`` ids per observation: (ids ``[B, k]``, per-token log-probs ``[B, k]``), batch flattened.
+
+        Args:
+            td: holds ``observation_history`` and ``task``.
+            num_tokens: ``k`` (default ``K``).
+            greedy: argmax instead of sampling (default: from TorchRL's exploration type).
+            use_cache: the KV-cached loop (``False`` recomputes the whole prefix at each step; same ids).
+        """
+        k = self.num_tokens if num_tokens is None else num_tokens
+        if not 1 <= k <= self.num_tokens:
+            raise ValueError(f"num_tokens must be in [1, {self.num_tokens}], got {k}")
+        if greedy is None:
+            greedy = exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE)
+        mk, mv = self._memory(td)
+        B, d, h = mk.shape[1], self.pos.shape[-1], self.blocks[0].heads
+        ids = torch.full((B, k), PAD, dtype=torch.long)
+        logps = torch.zeros(B, k)
+        ended = torch.zeros(B, dtype=torch.bool)
+        x = self.embed.weight[self.bos].expand(B, 1, d) + self.pos[:1]  # [B, 1, d]
+        cache = x.new_empty(len(self.blocks), 2, B, h, k, d // h) if use_cache else None
+        for i in range(k):
+            if use_cache:
+                for j, block in enumerate(self.blocks):
+                    x = block.step(x, mk[j], mv[j], cache[j], i)
+            else:
+                prefix = torch.cat([torch.full((B, 1), self.bos), ids[:, :i].clamp_min(0)], dim=1)
+                x = self.embed(prefix) + self.pos[: i + 1]  # [B, i + 1, d]
+                for j, block in enumerate(self.blocks):
+                    x = block(x, mk[j], mv[j], self.causal[: i + 1, : i + 1])
+            tok, logp = self._pick(self._logits(x[:, -1]), greedy)
+            ids[:, i] = torch.where(ended, PAD, tok)
+            logps[:, i] = torch.where(ended, 0.0, logp)
+            if self.eos is not None:
+                ended = ended | (tok == self.eos)
+                if ended.all():
+                    break
+            if use_cache and i + 1 < k:
+                x = self.embed(tok)[:, None] + self.pos[i + 1]  # [B, 1, d]
+        if self.eos is not None:
+            ids = ids.masked_fill(ids == self.eos, PAD)  # the tokenizer's own end marker
+        return ids, logps
+
+    def forward(self, tensordict: TensorDictBase, num_tokens: int | None = None) -> TensorDictBase:
+        """Write ids, per-token log-probs and their sum for the observations in ``tensordict``.
+
+        ``num_tokens`` defaults to the attribute ``default_num_tokens`` (``K`` unless set), so an env
+        rollout or a collector can run the policy with a prefix.
+        """
+        batch = tensordict.batch_size
+        ids, logps = self.sample(tensordict, num_tokens or self.default_num_tokens)
+        tensordict.set(keys.ACTION_TOKENS_KEY, ids.reshape(*batch, -1))
+        tensordict.set(TOKEN_LOG_PROB_KEY, logps.reshape(*batch, -1))
+        tensordict.set(LOG_PROB_KEY, logps.sum(-1).reshape(batch))
+        return tensordict
+
+    # -- persistence ---------------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> None:
+        """Write config + weights (with the observation statistics) to one file, atomically."""
+        save_module(self, path, FILE_FORMAT)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> TokenPolicy:
+        """Restore a policy written by :meth:`save`."""
+        return load_module(cls, path, FILE_FORMAT)
+
+
+def save_module(module: nn.Module, path: str | os.PathLike, file_format: str) -> None:
+    """Write ``module.config`` and its state dict to ``path`` atomically (a temp file, then a rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"format": file_format, "config": module.config, "state_dict": module.state_dict()}, tmp)
+    os.replace(tmp, path)
+
+
+def load_module(cls: type, path: str | os.PathLike, file_format: str) -> Any:
+    """Rebuild ``cls(**config)`` from a file written by :func:`save_module`; a foreign file raises."""
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise
+    except Exception as err:  # noqa: BLE001 - any unpickling failure means a corrupted file
+        raise ValueError(f"{path} is not a readable checkpoint (corrupted?): {err}") from err
+    if not isinstance(payload, dict) or payload.get("format") != file_format:
+        raise ValueError(f"{path} is not a {file_format} file")
+    module = cls(**payload["config"])
+    module.load_state_dict(payload["state_dict"])
+    return module.eval()

@@ -1,0 +1,64 @@
+"""Writing a run's results: atomic JSON, a markdown table, and the success / latency versus ``k`` plot.
+
+Examples:
+    >>> results = {"success_by_prefix": {"1": 0.2, "8": 0.6}, "latency_ms_by_prefix": {"1": 1.0, "8": 3.0},
+    ...            "success_by_prefix_by_task": {"1": {"a": 0.2}, "8": {"a": 0.6}}, "expert_success": {"a": 0.8}}
+    >>> print(results_table(results))
+    | k | success | of expert | a | latency ms |
+    |---|---|---|---|---|
+    | 1 | 0.200 | 0.25 | 0.20 | 1.00 |
+    | 8 | 0.600 | 0.75 | 0.60 | 3.00 |
+    <BLANKLINE>
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def write_json(path: str | os.PathLike, obj) -> None:
+    """Write ``obj`` as indented JSON, atomically (a temp file, then a rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def results_table(results: dict) -> str:
+    """One markdown row per evaluated ``k``: mean success, its share of the experts' mean, per task, latency."""
+    expert = sum(results["expert_success"].values()) / len(results["expert_success"])
+    tasks = list(next(iter(results["success_by_prefix_by_task"].values())))
+    lines = ["| k | success | of expert | " + " | ".join(tasks) + " | latency ms |",
+             "|---" * (len(tasks) + 4) + "|"]
+    for k, success in results["success_by_prefix"].items():
+        per_task = " | ".join(f"{results['success_by_prefix_by_task'][k][t]:.2f}" for t in tasks)
+        lines.append(f"| {k} | {success:.3f} | {success / expert:.2f} | {per_task} | "
+                     f"{results['latency_ms_by_prefix'][k]:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_success_latency(results: dict, path: str | os.PathLike) -> None:
+    """Success rate and decision latency (batch 1) versus the prefix length ``k``, side by side."""
+    names = list(results["success_by_prefix"])
+    fig, (left, right) = plt.subplots(1, 2, figsize=(8, 3.2))
+    left.plot(names, [results["success_by_prefix"][k] for k in names], "o-")
+    expert = sum(results["expert_success"].values()) / len(results["expert_success"])
+    left.axhline(expert, color="gray", linestyle="--", label="expert")
+    left.set(xlabel="tokens k", ylabel="success rate", ylim=(0, 1.05))
+    left.legend()
+    right.plot(names, [results["latency_ms_by_prefix"][k] for k in names], "o-", color="C1")
+    right.set(xlabel="tokens k", ylabel="ms per decision (batch 1)")
+    fig.tight_layout()
+    path = Path(path)
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
