@@ -160,6 +160,7 @@ def main(args: Args) -> dict:
     results = {
         "success_by_prefix": {k: e["success"] for k, e in evals.items()},
         "success_by_prefix_by_task": {k: e["success_by_task"] for k, e in evals.items()},
+        "episodes_by_prefix": {k: e["episodes"] for k, e in evals.items()},
         "latency_ms_by_prefix": latency,
         "expert_success": meta["expert_success"],
         "tokens_per_chunk": tok_summary["tokens_per_chunk"] if tok is not None else None,

@@ -103,10 +103,12 @@ def test_bc_oat_quick_continuous_baseline(tmp_path):
     assert list(results["success_by_prefix"]) == ["chunk"] and results["tokens_per_chunk"] is None
 
 
-def test_bc_oat_rejects_unknown_tokenizer(tmp_path):
-    proc = subprocess.run([sys.executable, "recipes/bc_oat.py", "--tokenizer", "vq", "--out", str(tmp_path)],
+@pytest.mark.parametrize(("flags", "message"), [(["--tokenizer", "vq"], "--tokenizer must be one of"),
+                                               (["--device", "cuda"], "cpu only")])
+def test_bc_oat_rejects_bad_flags(tmp_path, flags, message):
+    proc = subprocess.run([sys.executable, "recipes/bc_oat.py", *flags, "--out", str(tmp_path)],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and "--tokenizer must be one of" in proc.stderr
+    assert proc.returncode != 0 and message in proc.stderr
 
 
 def test_benchmark_oat_budget_recipe(mw_demos_dir, tmp_path):

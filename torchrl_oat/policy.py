@@ -33,8 +33,6 @@ from __future__ import annotations
 
 import math
 import os
-from pathlib import Path
-from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -44,6 +42,7 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from torchrl_oat import keys
+from torchrl_oat.checkpoint import load_module, save_module
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.layers import RowDropout
 
@@ -334,26 +333,3 @@ class TokenPolicy(TensorDictModuleBase):
         """Restore a policy written by :meth:`save`."""
         return load_module(cls, path, FILE_FORMAT)
 
-
-def save_module(module: nn.Module, path: str | os.PathLike, file_format: str) -> None:
-    """Write ``module.config`` and its state dict to ``path`` atomically (a temp file, then a rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"format": file_format, "config": module.config, "state_dict": module.state_dict()}, tmp)
-    os.replace(tmp, path)
-
-
-def load_module(cls: type, path: str | os.PathLike, file_format: str) -> Any:
-    """Rebuild ``cls(**config)`` from a file written by :func:`save_module`; a foreign file raises."""
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
-    except FileNotFoundError:
-        raise
-    except Exception as err:  # noqa: BLE001 - any unpickling failure means a corrupted file
-        raise ValueError(f"{path} is not a readable checkpoint (corrupted?): {err}") from err
-    if not isinstance(payload, dict) or payload.get("format") != file_format:
-        raise ValueError(f"{path} is not a {file_format} file")
-    module = cls(**payload["config"])
-    module.load_state_dict(payload["state_dict"])
-    return module.eval()

@@ -2,18 +2,20 @@
 
 Examples:
     >>> results = {"success_by_prefix": {"1": 0.2, "8": 0.6}, "latency_ms_by_prefix": {"1": 1.0, "8": 3.0},
-    ...            "success_by_prefix_by_task": {"1": {"a": 0.2}, "8": {"a": 0.6}}, "expert_success": {"a": 0.8}}
+    ...            "success_by_prefix_by_task": {"1": {"a": 0.2}, "8": {"a": 0.6}}, "expert_success": {"a": 0.8},
+    ...            "episodes_by_prefix": {"1": 100, "8": 100}}
     >>> print(results_table(results))
-    | k | success | of expert | a | latency ms |
-    |---|---|---|---|---|
-    | 1 | 0.200 | 0.25 | 0.20 | 1.00 |
-    | 8 | 0.600 | 0.75 | 0.60 | 3.00 |
+    | k | success | ± s.e. | of expert | a | latency ms |
+    |---|---|---|---|---|---|
+    | 1 | 0.200 | 0.040 | 0.25 | 0.20 | 1.00 |
+    | 8 | 0.600 | 0.049 | 0.75 | 0.60 | 3.00 |
     <BLANKLINE>
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -33,14 +35,16 @@ def write_json(path: str | os.PathLike, obj) -> None:
 
 
 def results_table(results: dict) -> str:
-    """One markdown row per evaluated ``k``: mean success, its share of the experts' mean, per task, latency."""
+    """One markdown row per evaluated ``k``: mean success with its binomial standard error, its share of the
+    experts' mean, per task, latency."""
     expert = sum(results["expert_success"].values()) / len(results["expert_success"])
     tasks = list(next(iter(results["success_by_prefix_by_task"].values())))
-    lines = ["| k | success | of expert | " + " | ".join(tasks) + " | latency ms |",
-             "|---" * (len(tasks) + 4) + "|"]
+    lines = ["| k | success | ± s.e. | of expert | " + " | ".join(tasks) + " | latency ms |",
+             "|---" * (len(tasks) + 5) + "|"]
     for k, success in results["success_by_prefix"].items():
         per_task = " | ".join(f"{results['success_by_prefix_by_task'][k][t]:.2f}" for t in tasks)
-        lines.append(f"| {k} | {success:.3f} | {success / expert:.2f} | {per_task} | "
+        se = math.sqrt(success * (1 - success) / results["episodes_by_prefix"][k])
+        lines.append(f"| {k} | {success:.3f} | {se:.3f} | {success / expert:.2f} | {per_task} | "
                      f"{results['latency_ms_by_prefix'][k]:.2f} |")
     return "\n".join(lines) + "\n"
 

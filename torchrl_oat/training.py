@@ -39,6 +39,8 @@ from torch.optim.swa_utils import AveragedModel
 from torchrl.objectives import LossModule
 from tqdm.auto import tqdm
 
+from torchrl_oat.checkpoint import write_atomic
+
 
 @dataclass
 class TrainConfig:
@@ -100,12 +102,6 @@ def make_optimizer(model: nn.Module, cfg: TrainConfig):
     return optimizer, schedule
 
 
-def _atomic_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def fit(
     model: nn.Module,
     batches: Callable[[], Any],
@@ -156,7 +152,7 @@ def fit(
     def save() -> None:
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
-            _atomic_save({"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
+            write_atomic({"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
                           "schedule": schedule.state_dict(), "rng": torch.get_rng_state(), "step": step,
                           "elapsed": elapsed, "config": asdict(cfg)}, path)
 

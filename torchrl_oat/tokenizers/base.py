@@ -12,12 +12,12 @@ atomically; ``ChunkTokenizer.load(path)`` (or ``load_tokenizer``) restores it bi
 from __future__ import annotations
 
 import os
-from pathlib import Path
 from typing import Any, ClassVar
 
 import torch
 from torch import nn
 
+from torchrl_oat.checkpoint import read_payload, write_atomic
 from torchrl_oat.normalize import ActionNormalizer
 
 FILE_FORMAT = "torchrl_oat.tokenizer/1"
@@ -140,26 +140,13 @@ class ChunkTokenizer(nn.Module):
     # -- persistence ---------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
         """Write kind, config, normaliser statistics and weights to one file, atomically."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        payload = {"format": FILE_FORMAT, "kind": self.kind, "horizon": self.horizon, "config": self.config,
-                   "action_dim": self.action_dim, "state_dict": self.state_dict()}
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
+        write_atomic({"format": FILE_FORMAT, "kind": self.kind, "horizon": self.horizon, "config": self.config,
+                      "action_dim": self.action_dim, "state_dict": self.state_dict()}, path)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> ChunkTokenizer:
         """Restore a tokenizer saved with :meth:`save`; ``cls`` other than the base checks the kind."""
-        path = Path(path)
-        try:
-            payload = torch.load(path, map_location="cpu", weights_only=False)
-        except FileNotFoundError:
-            raise
-        except Exception as err:  # noqa: BLE001 - any unpickling failure means a corrupted file
-            raise ValueError(f"{path} is not a readable tokenizer file (corrupted?): {err}") from err
-        if not isinstance(payload, dict) or payload.get("format") != FILE_FORMAT:
-            raise ValueError(f"{path} is not a torchrl_oat tokenizer file")
+        payload = read_payload(path, FILE_FORMAT, "torchrl_oat tokenizer file")
         kind = payload["kind"]
         if kind not in REGISTRY:
             raise ValueError(f"{path}: unknown tokenizer kind {kind!r}; known: {', '.join(sorted(REGISTRY))}")

@@ -1,0 +1,58 @@
+"""One-file checkpoints: written atomically (a temp file, then a rename), read back with a format check.
+
+Examples:
+    >>> import tempfile, pathlib
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "x.pt"
+    >>> write_atomic({"format": "demo/1", "value": 3}, path)
+    >>> read_payload(path, "demo/1", "demo file")["value"]
+    3
+    >>> _ = path.write_bytes(b"garbage")
+    >>> read_payload(path, "demo/1", "demo file")
+    Traceback (most recent call last):
+    ...
+    ValueError: ... is not a readable demo file (corrupted?): ...
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+
+def write_atomic(payload: Any, path: str | os.PathLike) -> None:
+    """``torch.save(payload)`` to ``path`` so that a reader never sees a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def read_payload(path: str | os.PathLike, file_format: str, what: str) -> dict:
+    """Load a dict written by :func:`write_atomic` whose ``"format"`` is ``file_format``; anything else raises
+    ``ValueError`` naming the file as not a (readable) ``what``."""
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise
+    except Exception as err:  # noqa: BLE001 - any unpickling failure means a corrupted file
+        raise ValueError(f"{path} is not a readable {what} (corrupted?): {err}") from err
+    if not isinstance(payload, dict) or payload.get("format") != file_format:
+        raise ValueError(f"{path} is not a {what}")
+    return payload
+
+
+def save_module(module: torch.nn.Module, path: str | os.PathLike, file_format: str) -> None:
+    """Write ``module.config`` and its state dict (buffers included) to one file, atomically."""
+    write_atomic({"format": file_format, "config": module.config, "state_dict": module.state_dict()}, path)
+
+
+def load_module(cls: type, path: str | os.PathLike, file_format: str) -> Any:
+    """Rebuild ``cls(**config)`` from a file written by :func:`save_module`, in eval mode."""
+    payload = read_payload(path, file_format, f"{file_format} checkpoint")
+    module = cls(**payload["config"])
+    module.load_state_dict(payload["state_dict"])
+    return module.eval()
