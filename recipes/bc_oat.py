@@ -138,7 +138,6 @@ def main(args: Args) -> dict:
     # 4. closed-loop evaluation per prefix length, and latency at batch 1
     prefixes = [k for k in args.prefixes if tok is not None and tok.prefix_decodable and k <= tok.num_tokens] or [None]
     evals = {}
-    torch.set_num_threads(1)  # the env workers take the other core; batch-1 decisions are op-overhead bound
     for k in prefixes:
         name = str(k or (tok.num_tokens if tok is not None else "chunk"))
         path = out / "eval" / f"k{name}.json"
@@ -154,6 +153,7 @@ def main(args: Args) -> dict:
         print(f"k={name}: success {evals[name]['success']:.3f} "
               f"({', '.join(f'{t} {s:.2f}' for t, s in evals[name]['success_by_task'].items())})")
     obs = windows.val[:1].select(keys.OBS_HISTORY, keys.TASK)
+    torch.set_num_threads(1)  # batch-1 decisions are op-overhead bound: one thread is fastest here
     latency = latency_by_prefix({name: (policy, tok, k) for name, k in zip(evals, prefixes, strict=True)}, obs,
                                 rounds=2 if args.quick else 5)
 
