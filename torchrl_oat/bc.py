@@ -63,13 +63,15 @@ def build_policy(windows: DemoWindows, tokenizer: ChunkTokenizer | None, **overr
                        variable_length=tokenizer.variable_length, **{**POLICY_DEFAULTS, **overrides})
 
 
-def bc_data(windows: DemoWindows, tokenizer: ChunkTokenizer | None, split: str = "train") -> TensorDict:
+def bc_data(windows: DemoWindows, tokenizer: ChunkTokenizer | None, split: str = "train", *,
+            normalizer: ActionNormalizer | None = None) -> TensorDict:
     """The windows of ``split`` with their BC targets: ids at ``("vla_action", "tokens")`` (tokenized once,
-    in batches), or for ``tokenizer=None`` the normalised chunk at ``("vla_action", "chunk_normalized")``."""
+    in batches), or for ``tokenizer=None`` the chunk normalised by ``normalizer`` (default: fitted on the train
+    actions, as ``build_policy`` does) at ``("vla_action", "chunk_normalized")``."""
     data = {"train": windows.train, "val": windows.val}[split].select(keys.OBS_HISTORY, keys.TASK,
                                                                       keys.ACTION_CHUNK_KEY)
     if tokenizer is None:
-        normalizer = ActionNormalizer.fit(windows.train_actions)
+        normalizer = normalizer or ActionNormalizer.fit(windows.train_actions)
         data.set(NORMALIZED_CHUNK_KEY, normalizer.normalize(data.get(keys.ACTION_CHUNK_KEY)))
         return data
     tokenize = OATTokenize(tokenizer)
@@ -107,8 +109,9 @@ def train_policy(
         **policy_overrides: :class:`TokenPolicy` arguments (``width``, ``depth``, ``top_k``...).
     """
     policy = build_policy(windows, tokenizer, **policy_overrides)
-    buffer = sample_buffer(bc_data(windows, tokenizer), batch_size=batch_size)
-    val = bc_data(windows, tokenizer, "val")[:2048] if windows.val.shape[0] else None
+    normalizer = getattr(policy, "action_normalizer", None)  # the continuous policy's own statistics
+    buffer = sample_buffer(bc_data(windows, tokenizer, normalizer=normalizer), batch_size=batch_size)
+    val = bc_data(windows, tokenizer, "val", normalizer=normalizer)[:2048] if windows.val.shape[0] else None
     loss = bc_loss(policy)
 
     def evaluate(ema_loss, step, seconds):

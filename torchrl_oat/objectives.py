@@ -25,7 +25,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from torchrl_oat import keys
-from torchrl_oat.policy import PAD, TokenPolicy
+from torchrl_oat.policy import PAD, TokenPolicy, after_end
 
 IGNORE = -100
 """Target id that ``F.cross_entropy`` skips (positions after a variable-length sequence's end)."""
@@ -43,8 +43,7 @@ def token_targets(ids: torch.Tensor, eos: int | None) -> torch.Tensor:
         return ids
     if eos is None:
         raise ValueError("ids hold PAD (-1) but the policy has no EOS: build it with variable_length=True")
-    after = torch.cat([torch.zeros_like(pad[..., :1]), pad[..., :-1]], dim=-1)  # a PAD precedes
-    return torch.where(after, IGNORE, torch.where(pad, eos, ids))
+    return torch.where(after_end(pad), IGNORE, torch.where(pad, eos, ids))
 
 
 class TokenBCLoss(LossModule):

@@ -44,14 +44,13 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl_oat import keys
 from torchrl_oat.checkpoint import load_module, save_module
 from torchrl_oat.normalize import ActionNormalizer
+from torchrl_oat.tokenizers.fast import PAD  # written after a variable-length sequence's end
 from torchrl_oat.tokenizers.layers import RowDropout
 
 TOKEN_LOG_PROB_KEY = ("vla_action", "token_log_prob")
 """Per-token log-probabilities ``[*B, k]`` of the ids the policy wrote (0 after a sequence's end)."""
 LOG_PROB_KEY = "action_log_prob"
 """Their sum ``[*B]``: the log-probability of the whole id sequence (TorchRL's default log-prob key)."""
-PAD = -1
-"""The id written after a variable-length sequence's end (the FAST tokenizer's padding id)."""
 FILE_FORMAT = "torchrl_oat.policy/1"
 
 
@@ -131,6 +130,11 @@ class DecoderBlock(nn.Module):
         return x + F.linear(F.gelu(y, approximate="tanh"), self.fc2.weight, self.fc2.bias)
 
 
+def after_end(pad: torch.Tensor) -> torch.Tensor:
+    """``[*B, k]`` PAD mask → the positions whose predecessor is PAD too (past the end-of-sequence slot)."""
+    return torch.cat([torch.zeros_like(pad[..., :1]), pad[..., :-1]], dim=-1)
+
+
 class TokenDist(torch.distributions.Categorical):
     """Per-position categorical over the policy's output ids ``[*B, k]`` that understands ``PAD`` suffixes.
 
@@ -146,9 +150,8 @@ class TokenDist(torch.distributions.Categorical):
         pad = value == PAD
         if self.eos is None or not pad.any():
             return super().log_prob(value)
-        after = torch.cat([torch.zeros_like(pad[..., :1]), pad[..., :-1]], dim=-1)  # a PAD precedes
         lp = super().log_prob(torch.where(pad, self.eos, value))
-        return lp.masked_fill(after, 0.0)
+        return lp.masked_fill(after_end(pad), 0.0)
 
 
 class TokenPolicy(TensorDictModuleBase):
@@ -216,9 +219,13 @@ class TokenPolicy(TensorDictModuleBase):
         kv = self.memory_kv(memory).view(B, M, 2, len(self.blocks), h, d // h)
         return kv.permute(2, 3, 0, 4, 1, 5).unbind(0)  # 2 x [L, B, h, To, d/h]
 
+    def _head(self, x: torch.Tensor) -> torch.Tensor:
+        """Final hidden states ``[B, T, d]`` → raw logits ``[B, T, V_out]`` (tied to the token embedding)."""
+        return F.linear(self.norm(x), self.embed.weight[: self.num_outputs])
+
     def _logits(self, x: torch.Tensor) -> torch.Tensor:
-        """Final hidden states ``[B, T, d]`` → temperature-scaled logits ``[B, T, V_out]`` (tied head)."""
-        return F.linear(self.norm(x), self.embed.weight[: self.num_outputs]) / self.temperature
+        """Final hidden states ``[B, T, d]`` → temperature-scaled logits ``[B, T, V_out]``."""
+        return self._head(x) / self.temperature
 
     def _truncate(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The ``top_k`` best logits and their ids (``None``: the whole vocabulary)."""
@@ -242,7 +249,7 @@ class TokenPolicy(TensorDictModuleBase):
         x = self.embed(self._inputs(ids.reshape(-1, k))) + self.pos[:k]  # [B, k, d]
         for i, block in enumerate(self.blocks):
             x = block(x, mk[i], mv[i], self.causal[:k, :k])
-        return F.linear(self.norm(x), self.embed.weight[: self.num_outputs]).reshape(*batch, k, -1)
+        return self._head(x).reshape(*batch, k, -1)
 
     def logits(self, td: TensorDictBase, ids: torch.Tensor | None = None) -> torch.Tensor:
         """Teacher-forced logits as sampling sees them: temperature-scaled, ``-inf`` outside the top k."""
