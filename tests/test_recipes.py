@@ -74,9 +74,16 @@ def test_benchmark_tokenizers_recipe(mw_demos_dir, tokenizer_files, tmp_path):
     assert (tmp_path / "bench_mse_by_prefix.png").exists() and (tmp_path / "bench_prefix_lab.png").exists()
 
 
-def test_bc_oat_quick(tmp_path):
-    out = tmp_path / "run"
-    stdout = run("recipes/bc_oat.py", "--quick", "--out", str(out), "--demos-dir", str(tmp_path / "demos"))
+@pytest.fixture(scope="module")
+def bc_quick_run(tmp_path_factory):
+    """A ``bc_oat.py --quick`` run directory and its printed output."""
+    tmp = tmp_path_factory.mktemp("bc")
+    stdout = run("recipes/bc_oat.py", "--quick", "--out", str(tmp / "run"), "--demos-dir", str(tmp / "demos"))
+    return tmp / "run", stdout
+
+
+def test_bc_oat_quick(bc_quick_run):
+    out, stdout = bc_quick_run
     results = json.loads((out / "results.json").read_text())
     assert set(results["success_by_prefix"]) == {"1", "2", "4", "8"}
     assert set(results["latency_ms_by_prefix"]) == {"1", "2", "4", "8"}
@@ -91,9 +98,39 @@ def test_bc_oat_quick(tmp_path):
         assert (out / name).exists(), name
     assert "| k | success |" in stdout
     # every stage's output exists: a rerun skips them all and reports the same evaluation
-    again = run("recipes/bc_oat.py", "--quick", "--out", str(out), "--demos-dir", str(tmp_path / "demos"))
+    again = run("recipes/bc_oat.py", "--quick", "--out", str(out), "--demos-dir", str(out.parent / "demos"))
     assert "| k | success |" in again
     assert json.loads((out / "results.json").read_text())["success_by_prefix"] == results["success_by_prefix"]
+
+
+def test_rl_finetune_quick(bc_quick_run, tmp_path):
+    run_dir, _ = bc_quick_run
+    out = tmp_path / "rl"
+    stdout = run("recipes/rl_finetune.py", "--checkpoint", str(run_dir), "--quick", "--out", str(out))
+    results = json.loads((out / "results.json").read_text())
+    assert 0 <= results["success_before"] <= 1 and 0 <= results["success_after"] <= 1
+    assert set(results["success_after_by_task"]) == set(results["success_before_by_task"])
+    assert results["iterations"] == 2 and results["env_steps"] > 0 and results["wall_s"] > 0
+    assert results["config"]["algo"] == "grpo" and results["config"]["rl"]["group_size"] == 2
+    assert len(results["train_curve"]) == 2 and results["curve"][0]["env_steps"] == 0
+    for name in ("policy.pt", "record.json", "rl.ckpt", "success_curve.png", "results.md", "eval/before.json"):
+        assert (out / name).exists(), name
+    assert "| before |" in stdout
+    # a fine-tuned policy loads; a rerun skips every stage; PPO on a prefix runs too
+    again = run("recipes/rl_finetune.py", "--checkpoint", str(run_dir), "--quick", "--out", str(out))
+    assert "| after |" in again and json.loads((out / "results.json").read_text())["env_steps"] == results["env_steps"]
+    run("recipes/rl_finetune.py", "--checkpoint", str(run_dir), "--quick", "--algo", "ppo", "--num-tokens", "2",
+        "--out", str(tmp_path / "ppo"))
+    assert json.loads((tmp_path / "ppo" / "results.json").read_text())["config"]["rl"]["num_tokens"] == 2
+
+
+@pytest.mark.parametrize(("flags", "message"), [(["--algo", "sac"], "algo must be one of"),
+                                               (["--checkpoint", "/nonexistent"], "no tokenizer.pt")])
+def test_rl_finetune_rejects_bad_flags(bc_quick_run, tmp_path, flags, message):
+    args = ["--checkpoint", str(bc_quick_run[0]), "--out", str(tmp_path), *flags]
+    proc = subprocess.run([sys.executable, "recipes/rl_finetune.py", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode != 0 and message in proc.stderr
 
 
 def test_bc_oat_quick_continuous_baseline(tmp_path):

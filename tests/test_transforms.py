@@ -204,3 +204,25 @@ def test_inside_serial_and_parallel_envs(batched):
     assert td.shape == (2, 4) and td["next", "vla_action", "chunk"].shape == (2, 4, H, 4)
     assert td["next", "done"][:, 2].all(), "10 steps: the third decision ends inside its chunk"
     env.close()
+
+
+@pytest.mark.parametrize("reward", ["sum", "success"])
+def test_execute_chunk_reward_also_when_the_episode_ends_inside_the_chunk(reward):
+    from torchrl_oat.transforms import ExecuteChunk
+
+    env = make_env("metaworld", "coffee-pull", seed=0, max_steps=10, success_hold=1)
+    env = env.append_transform(ExecuteChunk(8, 4, num_exec=4, reward=reward))
+    td = env.rollout(5)  # 4 + 4 + 2 steps: the last decision is truncated inside its chunk
+    assert td.shape == (3,) and td["next", "truncated"][-1].all()
+    rewards = td["next", "reward"].squeeze(-1)
+    if reward == "success":  # random chunks never succeed: no dense reward leaks, not even at the end
+        assert torch.equal(rewards, torch.zeros(3))
+    else:
+        assert (rewards > 0).all()
+
+
+def test_execute_chunk_rejects_an_unknown_reward():
+    from torchrl_oat.transforms import ExecuteChunk
+
+    with pytest.raises(ValueError, match="reward must be one of"):
+        ExecuteChunk(8, 4, num_exec=4, reward="dense")

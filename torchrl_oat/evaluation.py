@@ -47,15 +47,17 @@ EVAL_SEED = 1_000_003
 
 def make_eval_env(suite: str, task: str, *, tasks: Sequence[str], tokenizer: ChunkTokenizer | None,
                   horizon: int, action_dim: int, num_exec: int = 16, obs_horizon: int = 2,
-                  num_tokens: int | None = None, max_steps: int | None = None, seed: int = 0) -> EnvBase:
-    """One task as the policy sees it: observation history in, ids (or a raw chunk) out, one decision a step."""
+                  num_tokens: int | None = None, max_steps: int | None = None, seed: int = 0,
+                  reward: str = "sum") -> EnvBase:
+    """One task as the policy sees it: observation history in, ids (or a raw chunk) out, one decision a step
+    (its reward: the executed rewards summed, or ``reward="success"``: 1.0 if it succeeded)."""
     env = make_env(suite, task, tasks=tasks, seed=seed, max_steps=max_steps, success_hold=1)
     env = env.append_transform(StepCounter())  # counts simulator steps (inside the chunks too)
     env = env.append_transform(UnsqueezeTransform(-2, in_keys=[keys.OBS], out_keys=[keys.OBS_HISTORY]))
     env = env.append_transform(CatFrames(N=obs_horizon, dim=-2, in_keys=[keys.OBS_HISTORY], padding="same"))
     if tokenizer is None:
-        return env.append_transform(ExecuteChunk(horizon, action_dim, num_exec=num_exec))
-    return env.append_transform(OATDetokenize(tokenizer, num_exec=num_exec, num_tokens=num_tokens))
+        return env.append_transform(ExecuteChunk(horizon, action_dim, num_exec=num_exec, reward=reward))
+    return env.append_transform(OATDetokenize(tokenizer, num_exec=num_exec, num_tokens=num_tokens, reward=reward))
 
 
 def evaluate_policy(
@@ -73,6 +75,7 @@ def evaluate_policy(
     exploration: ExplorationType = ExplorationType.RANDOM,
     parallel: bool = True,
     progress: bool = True,
+    task_set: Sequence[str] | None = None,
 ) -> dict:
     """Success rate of ``policy`` over ``episodes_per_task`` fixed episodes of each task.
 
@@ -89,16 +92,21 @@ def evaluate_policy(
         exploration: TorchRL exploration type (``RANDOM``: sample, as the paper; ``DETERMINISTIC``: argmax).
         parallel: ``ParallelEnv`` (one process per env) or ``SerialEnv``.
         progress: show a tqdm bar.
+        task_set: the task set the policy's task one-hot ranges over (default: ``tasks``), for evaluating a
+            multi-task policy on some of its tasks (each task keeps its episodes: seeds follow its index here).
 
     Returns:
         ``{"success": float, "success_by_task": {task: float}, "episodes": int, "env_steps": int,
         "decisions": int, "decode_failures": int, "seconds": float}``.
     """
     task_list = resolve_tasks(suite, tasks)
+    task_set = task_list if task_set is None else resolve_tasks(suite, task_set)
+    if not set(task_list) <= set(task_set):
+        raise ValueError(f"tasks {task_list} are not all in the policy's task set {task_set}")
     per_wave = max(1, -(-num_envs // len(task_list)))  # envs per task in a wave
     horizon = tokenizer.horizon if tokenizer is not None else policy.horizon
     action_dim = tokenizer.action_dim if tokenizer is not None else policy.action_dim
-    factories = [partial(make_eval_env, suite, task, tasks=task_list, tokenizer=tokenizer, horizon=horizon,
+    factories = [partial(make_eval_env, suite, task, tasks=task_set, tokenizer=tokenizer, horizon=horizon,
                          action_dim=action_dim, num_exec=num_exec, obs_horizon=policy.config["obs_horizon"],
                          num_tokens=num_tokens, max_steps=max_steps)
                  for task in task_list for _ in range(per_wave)]
@@ -115,8 +123,8 @@ def evaluate_policy(
     try:
         for first in range(0, episodes_per_task, per_wave):
             count = min(per_wave, episodes_per_task - first)  # the last wave may repeat its last episode
-            seeds = [episode_seed(EVAL_SEED + seed, i, first + min(j, count - 1))
-                     for i in range(len(task_list)) for j in range(per_wave)]
+            seeds = [episode_seed(EVAL_SEED + seed, task_set.index(task), first + min(j, count - 1))
+                     for task in task_list for j in range(per_wave)]
             td = env.reset(TensorDict({keys.RESET_SEED: torch.tensor(seeds)}, [len(seeds)]))
             with set_exploration_type(exploration), torch.inference_mode():
                 roll = env.rollout(max_decisions, policy, tensordict=td, auto_reset=False,

@@ -1,4 +1,6 @@
-"""Token-space objectives: :class:`TokenBCLoss`, cross-entropy on the ids of demonstration chunks.
+"""Token-space objectives: :class:`TokenBCLoss` (cross-entropy on the ids of demonstration chunks) and
+:class:`TokenPPOLoss` (TorchRL's ``ClipPPOLoss`` on per-token log-probabilities, with an optional KL
+penalty to a frozen reference policy) for GRPO and PPO in token space.
 
 Examples:
     >>> import torch
@@ -22,10 +24,10 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
+from torchrl.objectives import ClipPPOLoss, LossModule
 
 from torchrl_oat import keys
-from torchrl_oat.policy import PAD, TokenPolicy, after_end
+from torchrl_oat.policy import PAD, TOKEN_LOG_PROB_KEY, TokenDist, TokenPolicy, after_end
 
 IGNORE = -100
 """Target id that ``F.cross_entropy`` skips (positions after a variable-length sequence's end)."""
@@ -93,3 +95,92 @@ class TokenBCLoss(LossModule):
         valid = targets != IGNORE
         accuracy = (logits.argmax(-1) == targets)[valid].float().mean()
         return TensorDict({"loss_token_ce": loss, "token_accuracy": accuracy.detach()}, [])
+
+
+def token_kl(logits: torch.Tensor, ref_logits: torch.Tensor) -> torch.Tensor:
+    """``KL(p || p_ref)`` per position, exact over the vocabulary: logits ``[*B, k, V]`` → ``[*B, k]``.
+
+    Examples:
+        >>> x = torch.randn(2, 3, 5)
+        >>> token_kl(x, x).abs().max().item() < 1e-6, bool((token_kl(x, torch.zeros(2, 3, 5)) > 0).all())
+        (True, True)
+    """
+    logp, ref = logits.log_softmax(-1), ref_logits.log_softmax(-1)
+    return (logp.exp() * (logp - ref)).sum(-1)
+
+
+class TokenPPOLoss(ClipPPOLoss):
+    """TorchRL's ``ClipPPOLoss`` over a :class:`~torchrl_oat.policy.TokenPolicy`'s id sequences.
+
+    Each decision's action is its id sequence ``("vla_action", "tokens") [*B, k]``; the ratio is taken per
+    token against the per-token log-probabilities recorded while acting (``("vla_action", "token_log_prob")``)
+    and the decision's advantage ``[*B, 1]`` is broadcast over its tokens. ``critic_network=None`` gives GRPO
+    (advantages from :class:`~torchrl.objectives.llm.MCAdvantage`); with a critic it is PPO (advantages from
+    ``loss.value_estimator``, e.g. GAE over decisions). The modules are used as they are (``functional=False``):
+    the collector's policy is the one being trained.
+
+    Args:
+        actor_network: the policy.
+        critic_network: a value operator writing ``state_value`` (``None``: critic-free).
+        reference: a frozen policy (e.g. the BC policy) for the KL penalty; kept outside the module tree, so
+            its weights are neither trained nor saved with the loss.
+        kl_coef: weight of ``loss_kl = kl_coef * KL(policy || reference)``, the exact per-token KL of the
+            temperature-scaled distributions before top-k truncation, averaged over tokens.
+        **kwargs: ``ClipPPOLoss`` arguments (``clip_epsilon`` — a ``(low, high)`` pair clips asymmetrically —,
+            ``entropy_bonus``, ``entropy_coeff``, ``critic_coeff``, ``normalize_advantage``...).
+
+    Returns (``forward``): ``ClipPPOLoss``'s entries (``loss_objective``, ``clip_fraction``, ``mean_ratio``...;
+    ``kl_approx`` over the tokens still inside the current top k), ``outside_top_k`` (the share of stored ids
+    that left it: their ratio is 0 and they get no gradient) and, with a reference, ``loss_kl`` and ``kl_ref``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_oat.policy import TokenPolicy
+        >>> policy = TokenPolicy(obs_dim=5, num_tasks=1, vocab_size=16, num_tokens=4, width=32, depth=1)
+        >>> td = policy(TensorDict({"observation_history": torch.randn(6, 2, 5), "task": torch.ones(6, 1)}, [6]))
+        >>> td["advantage"] = torch.randn(6, 1)
+        >>> loss = TokenPPOLoss(policy, reference=policy, kl_coef=0.1)
+        >>> out = loss(td)
+        >>> round(out["mean_ratio"].item(), 4), round(out["kl_ref"].item(), 4)  # before any update
+        (1.0, 0.0)
+    """
+
+    def __init__(self, actor_network: TokenPolicy, critic_network=None, *, reference: TokenPolicy | None = None,
+                 kl_coef: float = 0.0, **kwargs):
+        kwargs.setdefault("entropy_bonus", False)
+        super().__init__(actor_network, critic_network, functional=False, **kwargs)
+        self.set_keys(action=keys.ACTION_TOKENS_KEY, sample_log_prob=TOKEN_LOG_PROB_KEY)
+        if kl_coef < 0:
+            raise ValueError(f"kl_coef must be >= 0, got {kl_coef}")
+        if kl_coef > 0 and reference is None:
+            raise ValueError("kl_coef > 0 needs a reference policy")
+        self.kl_coef = kl_coef
+        self._reference = (reference,)  # a tuple: not a submodule
+        self._dist: TokenDist | None = None
+
+    def _log_weight(self, tensordict, adv_shape):
+        out = super()._log_weight(tensordict, adv_shape)
+        self._dist = out[1]  # the current distribution, reused by the KL penalty
+        return out
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        out = super().forward(tensordict)
+        ids = tensordict.get(keys.ACTION_TOKENS_KEY)
+        with torch.no_grad():  # a token that left the current top k has log-prob -inf (ratio 0, no gradient)
+            log_prob = self._dist.log_prob(ids)
+            inside = log_prob.isfinite()
+            out.set("outside_top_k", 1.0 - inside.float().mean())
+            prev = tensordict.get(self.tensor_keys.sample_log_prob)
+            out.set("kl_approx", (prev - log_prob)[inside].mean())  # TorchRL's diagnostic, over finite tokens
+        reference = self._reference[0]
+        if reference is not None:
+            with torch.no_grad():
+                ref_logits = reference.teacher_forced(tensordict).float() / reference.temperature
+            kl = token_kl(self._dist.raw_logits, ref_logits)  # [*B, k]
+            valid = ~after_end(ids == PAD)  # positions up to the sequence's end
+            kl = (kl * valid).sum() / valid.sum()
+            out.set("loss_kl", self.kl_coef * kl)
+            out.set("kl_ref", kl.detach())
+        self._dist = None
+        return out

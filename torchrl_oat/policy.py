@@ -142,9 +142,12 @@ class TokenDist(torch.distributions.Categorical):
     (log 1): the sequence has ended. Fixed-length tokenizers never write ``PAD``.
     """
 
-    def __init__(self, logits: torch.Tensor, eos: int | None):
+    def __init__(self, logits: torch.Tensor, eos: int | None, raw_logits: torch.Tensor | None = None):
         super().__init__(logits=logits)
         self.eos = eos
+        self.raw_logits = logits if raw_logits is None else raw_logits
+        """The temperature-scaled logits before the top-k truncation ``[*B, k, V_out]`` (finite everywhere:
+        what a KL penalty to a reference policy compares)."""
 
     def log_prob(self, value: torch.Tensor) -> torch.Tensor:
         pad = value == PAD
@@ -253,15 +256,19 @@ class TokenPolicy(TensorDictModuleBase):
 
     def logits(self, td: TensorDictBase, ids: torch.Tensor | None = None) -> torch.Tensor:
         """Teacher-forced logits as sampling sees them: temperature-scaled, ``-inf`` outside the top k."""
-        logits = self.teacher_forced(td, ids) / self.temperature
+        return self._mask_top_k(self.teacher_forced(td, ids) / self.temperature)
+
+    def _mask_top_k(self, logits: torch.Tensor) -> torch.Tensor:
         values, index = self._truncate(logits)
-        if index is not None:
-            logits = torch.full_like(logits, float("-inf")).scatter(-1, index, values)
-        return logits
+        if index is None:
+            return logits
+        return torch.full_like(logits, float("-inf")).scatter(-1, index, values)
 
     def get_dist(self, td: TensorDictBase) -> TokenDist:
-        """The teacher-forced distribution over the stored ids (one categorical per position)."""
-        return TokenDist(self.logits(td), self.eos)
+        """The teacher-forced distribution over the stored ids (one categorical per position, fp32), with the
+        untruncated logits at ``raw_logits``."""
+        raw = self.teacher_forced(td).float() / self.temperature
+        return TokenDist(self._mask_top_k(raw), self.eos, raw_logits=raw)
 
     # -- sampling ------------------------------------------------------------------------------------
     def _pick(self, logits: torch.Tensor, greedy: bool) -> tuple[torch.Tensor, torch.Tensor]:

@@ -34,6 +34,16 @@ def write_json(path: str | os.PathLike, obj) -> None:
     os.replace(tmp, path)
 
 
+def save_figure(fig, path: str | os.PathLike) -> None:
+    """Lay out ``fig`` and write it to ``path`` atomically (a temp file, then a rename); closes it."""
+    fig.tight_layout()
+    path = Path(path)
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
 def results_table(results: dict) -> str:
     """One markdown row per evaluated ``k``: mean success with its binomial standard error, its share of the
     experts' mean, per task, latency."""
@@ -60,9 +70,46 @@ def plot_success_latency(results: dict, path: str | os.PathLike) -> None:
     left.legend()
     right.plot(names, [results["latency_ms_by_prefix"][k] for k in names], "o-", color="C1")
     right.set(xlabel="tokens k", ylabel="ms per decision (batch 1)")
-    fig.tight_layout()
-    path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path)
+
+
+def rl_table(results: dict) -> str:
+    """Success before and after RL fine-tuning (overall with binomial standard errors, then per task).
+
+    Examples:
+        >>> print(rl_table({"success_before": 0.3, "success_after": 0.5, "episodes": 100, "env_steps": 5000,
+        ...                 "success_before_by_task": {"a": 0.3}, "success_after_by_task": {"a": 0.5}}))
+        | | success | ± s.e. | a | env steps |
+        |---|---|---|---|---|
+        | before | 0.300 | 0.046 | 0.30 | 0 |
+        | after | 0.500 | 0.050 | 0.50 | 5000 |
+        <BLANKLINE>
+    """
+    tasks = list(results["success_before_by_task"])
+    lines = ["| | success | ± s.e. | " + " | ".join(tasks) + " | env steps |", "|---" * (len(tasks) + 4) + "|"]
+    for name, steps in (("before", 0), ("after", results["env_steps"])):
+        success = results[f"success_{name}"]
+        se = math.sqrt(success * (1 - success) / results["episodes"])
+        per_task = " | ".join(f"{results[f'success_{name}_by_task'][t]:.2f}" for t in tasks)
+        lines.append(f"| {name} | {success:.3f} | {se:.3f} | {per_task} | {steps} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_rl_curve(results: dict, path: str | os.PathLike) -> None:
+    """Success versus env steps during fine-tuning: the fixed evaluation episodes (points) and the training
+    rollouts (a moving average over iterations)."""
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    train = results["train_curve"]
+    if train:
+        window = max(1, len(train) // 10)
+        values = [t["success"] for t in train]
+        smooth = [sum(values[max(0, i - window + 1) : i + 1]) / len(values[max(0, i - window + 1) : i + 1])
+                  for i in range(len(values))]
+        ax.plot([t["env_steps"] for t in train], smooth, color="C1", alpha=0.8,
+                label=f"training rollouts (mean of {window})")
+    curve = results["curve"]
+    ax.plot([c["env_steps"] for c in curve], [c["success"] for c in curve], "o-", color="C0",
+            label="evaluation episodes")
+    ax.set(xlabel="env steps", ylabel="success rate", ylim=(0, 1.05))
+    ax.legend()
+    save_figure(fig, path)

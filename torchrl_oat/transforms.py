@@ -8,6 +8,11 @@
   :class:`~torchrl.envs.transforms.MultiAction`). One outer step is one decision: its reward is the sum of
   the executed rewards, ``success`` is set if any executed step succeeded, and the episode's ``done`` /
   ``truncated`` if it ended inside the chunk (the rest of the chunk is then not executed).
+  With ``reward="success"`` the decision's reward is instead its success (1.0 or 0.0), the sparse reward
+  of token-space RL.
+
+Transforms appended *after* these ones do not see a decision whose episode ended inside the chunk (TorchRL's
+``MultiAction`` then skips the outer step), so whatever must hold for every decision is done here.
 
 Examples:
     >>> import torch
@@ -35,6 +40,7 @@ from torchrl.envs.transforms import MultiAction, Transform
 from torchrl_oat import keys
 from torchrl_oat.tokenizers.base import ChunkTokenizer, load_tokenizer
 
+REWARDS = ("sum", "success")
 EXEC_KEY = ("vla_action", "executed")
 """Where the executed part of the decoded chunk ``[*B, n, D]`` is handed to ``MultiAction`` (internal)."""
 
@@ -84,6 +90,8 @@ class ExecuteChunk(MultiAction):
         horizon: ``H``, actions per chunk.
         action_dim: ``D``.
         num_exec: ``n``, the executed actions per decision (1 ≤ n ≤ H; the paper: 16 of 32).
+        reward: ``"sum"`` (the executed rewards summed) or ``"success"`` (1.0 if the decision succeeded, else
+            0.0: the sparse RL reward; needs an env with ``success``).
         chunk_key: where the policy writes the raw chunk.
         action_key: the base env's action key.
 
@@ -99,10 +107,13 @@ class ExecuteChunk(MultiAction):
         (torch.Size([2, 8, 4]), 8)
     """
 
-    def __init__(self, horizon: int, action_dim: int, *, num_exec: int = 16, chunk_key=keys.ACTION_CHUNK_KEY,
-                 action_key=keys.ACTION):
+    def __init__(self, horizon: int, action_dim: int, *, num_exec: int = 16, reward: str = "sum",
+                 chunk_key=keys.ACTION_CHUNK_KEY, action_key=keys.ACTION):
         if not 1 <= num_exec <= horizon:
             raise ValueError(f"num_exec must be in [1, H={horizon}], got {num_exec}")
+        if reward not in REWARDS:
+            raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {reward!r}")
+        self.reward = reward
         # stack_rewards / stack_observations keep MultiAction's per-step records (self.rewards, self.obs),
         # which _step folds into one decision; the outer specs are left unstacked
         super().__init__(dim=1, stack_rewards=True, stack_observations=True, action_key=action_key,
@@ -192,6 +203,10 @@ class ExecuteChunk(MultiAction):
                 success.append(next_tensordict.get(keys.SUCCESS))
             if success:
                 next_tensordict.set(keys.SUCCESS, torch.stack(success).any(0))
+        if self.reward == "success":
+            if keys.SUCCESS not in self.parent.observation_keys:
+                raise KeyError(f'reward="success" needs an env that reports {keys.SUCCESS!r}')
+            next_tensordict.set(reward_key, next_tensordict.get(keys.SUCCESS).to(torch.float32))
         if self._chunk is not None and self.report_key is not None:
             next_tensordict.set(self.report_key, self._chunk)
         return next_tensordict
@@ -205,6 +220,7 @@ class OATDetokenize(ExecuteChunk):
         num_exec: ``n``, the executed actions per decision (1 ≤ n ≤ H; the paper: 16 of 32).
         num_tokens: ``k``, the ids per decision the action spec declares (default ``K``; 1 ≤ k ≤ K for
             prefix-decodable tokenizers). Unbatched envs decode any valid ``k``; batched envs need the spec's.
+        reward: ``"sum"`` or ``"success"`` (see :class:`ExecuteChunk`).
         tokens_key: where the policy writes the ids ``[*B, k]``.
         chunk_key: where the decoded chunk ``[*B, H, D]`` (raw units, clipped) is reported, in ``next``.
         action_key: the base env's action key.
@@ -213,9 +229,10 @@ class OATDetokenize(ExecuteChunk):
     """
 
     def __init__(self, tokenizer: ChunkTokenizer, *, num_exec: int = 16, num_tokens: int | None = None,
-                 tokens_key=keys.ACTION_TOKENS_KEY, chunk_key=keys.ACTION_CHUNK_KEY, action_key=keys.ACTION):
-        super().__init__(tokenizer.horizon, tokenizer.action_dim, num_exec=num_exec, chunk_key=tokens_key,
-                         action_key=action_key)
+                 reward: str = "sum", tokens_key=keys.ACTION_TOKENS_KEY, chunk_key=keys.ACTION_CHUNK_KEY,
+                 action_key=keys.ACTION):
+        super().__init__(tokenizer.horizon, tokenizer.action_dim, num_exec=num_exec, reward=reward,
+                         chunk_key=tokens_key, action_key=action_key)
         num_tokens = tokenizer.num_tokens if num_tokens is None else num_tokens
         if num_tokens != tokenizer.num_tokens and not (tokenizer.prefix_decodable and 1 <= num_tokens):
             raise ValueError(f"num_tokens={num_tokens}: {tokenizer.kind} takes exactly {tokenizer.num_tokens} ids")
@@ -242,3 +259,4 @@ class OATDetokenize(ExecuteChunk):
         if ids is None:
             raise KeyError(f"OATDetokenize expected ids at {self.tokens_key!r} before env.step")
         return self.tokenizer.decode(ids)  # [*B, H, D], raw units; ValueError on bad ids
+

@@ -1,0 +1,153 @@
+"""Token-space RL fine-tuning of a ``bc_oat.py`` run: evaluate, fine-tune with GRPO or PPO, evaluate again.
+
+    python recipes/rl_finetune.py --checkpoint runs/metaworld-coffee-pull-v3-oat-seed0     # GRPO, k = K
+    python recipes/rl_finetune.py --checkpoint RUN --algo ppo --num-tokens 2               # PPO acting with OAT2
+    python recipes/rl_finetune.py --checkpoint RUN --quick --out /tmp/rl                   # a smoke run
+
+The before / after evaluations use the same fixed episodes (seeds) as ``bc_oat.py``'s. Every stage writes its
+output atomically into ``--out`` and is skipped when it exists; ``--resume`` continues a killed fine-tuning
+from its checkpoint. ``results.json``, ``results.md`` and ``success_curve.png`` summarise the run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import torch
+import tyro
+from torchrl.record.loggers import get_logger
+
+from torchrl_oat import report
+from torchrl_oat.demos import package_versions
+from torchrl_oat.envs import resolve_tasks
+from torchrl_oat.evaluation import evaluate_policy
+from torchrl_oat.policy import TokenPolicy
+from torchrl_oat.rl import RLConfig, finetune
+from torchrl_oat.tokenizers import load_tokenizer
+
+
+@dataclass
+class Args:
+    checkpoint: str
+    """A bc_oat.py run directory (tokenizer.pt, policy.pt, results.json)."""
+    algo: str = "grpo"
+    """grpo (group-relative, no critic) or ppo (critic + GAE)."""
+    out: str | None = None
+    """Output directory (default CHECKPOINT/rl-<algo>-k<k>-seed<seed>)."""
+    tasks: str | None = None
+    """Tasks to fine-tune and evaluate on (default: the run's; a subset keeps the run's task one-hot)."""
+    num_tokens: int | None = None
+    """k, the ids per decision to act and learn with (default: all K; any prefix for OAT)."""
+    reward: str = "success"
+    """success (sparse, 1 at the succeeding decision) or sum (the env's dense reward summed over the chunk)."""
+    minutes: float = 25.0
+    """Fine-tuning time budget (collection + updates; the evaluations come on top)."""
+    iterations: int = 1000
+    """At most this many collect-and-update iterations."""
+    group_size: int = RLConfig.group_size
+    """G, rollouts per initial state (GRPO)."""
+    num_envs: int = RLConfig.num_envs
+    """Envs stepped together (ParallelEnv workers)."""
+    trajs_per_iter: int = RLConfig.trajs_per_iter
+    """Complete trajectories per iteration."""
+    epochs: int = RLConfig.epochs
+    """Passes over each iteration's decisions."""
+    minibatch: int = RLConfig.minibatch
+    """Decisions per gradient step."""
+    lr: float = RLConfig.lr
+    """Policy learning rate."""
+    kl_coef: float = RLConfig.kl_coef
+    """KL penalty to the BC policy (0: none)."""
+    entropy_coef: float = RLConfig.entropy_coef
+    """Entropy bonus (0: none)."""
+    eval_episodes: int = 100
+    """Evaluation episodes per task, before and after (the same seeds)."""
+    eval_every: int = 0
+    """Also evaluate every so many iterations, for the curve (0: only before and after)."""
+    curve_episodes: int = 50
+    """Episodes per task of those evaluations (the first of the same fixed episodes)."""
+    seed: int = 0
+    """Seeds the training episodes and the updates (the evaluation episodes follow the run's seed)."""
+    logger: str = "csv"
+    """TorchRL logger: csv, tensorboard or wandb (the latter two if installed)."""
+    resume: bool = False
+    """Continue a killed fine-tuning from its checkpoint (else an existing checkpoint is overwritten)."""
+    quick: bool = False
+    """A ~1-minute smoke run (2 iterations of 4 trajectories, 1 evaluation episode); numbers not meaningful."""
+
+
+def main(args: Args) -> dict:
+    start = time.perf_counter()
+    run = Path(args.checkpoint)
+    for name in ("tokenizer.pt", "policy.pt", "results.json"):
+        if not (run / name).exists():
+            raise SystemExit(f"--checkpoint {run}: no {name}; give a bc_oat.py run directory with a token policy")
+    bc = json.loads((run / "results.json").read_text())["config"]
+    tok, policy = load_tokenizer(run / "tokenizer.pt"), TokenPolicy.load(run / "policy.pt")
+    task_set = resolve_tasks(bc["suite"], bc["tasks"])
+    tasks = task_set if args.tasks is None else resolve_tasks(bc["suite"], args.tasks)
+    if args.quick:
+        args.iterations, args.group_size, args.num_envs, args.trajs_per_iter = 2, 2, 2, 4
+        args.eval_episodes = args.curve_episodes = 1
+    options = {f.name: getattr(args, f.name) for f in fields(RLConfig) if hasattr(args, f.name)}
+    try:
+        cfg = RLConfig(**options, max_seconds=60 * args.minutes, num_exec=bc["num_exec"])
+    except ValueError as err:
+        raise SystemExit(str(err)) from err
+    k = cfg.num_tokens or tok.num_tokens
+    out = Path(args.out or run / f"rl-{args.algo}-k{k}-seed{args.seed}")
+    out.mkdir(parents=True, exist_ok=True)
+    logger = get_logger(args.logger, logger_name=str(out / "logs"), experiment_name="rl_finetune")
+    torch.manual_seed(args.seed)
+
+    def evaluate(name: str, episodes: int) -> dict:
+        path = out / "eval" / f"{name}.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        result = evaluate_policy(policy, bc["suite"], tasks, tokenizer=tok, episodes_per_task=episodes, num_tokens=k,
+                                 num_envs=bc["num_envs"], num_exec=bc["num_exec"], seed=bc["seed"], task_set=task_set)
+        if name in ("before", "after"):
+            report.write_json(path, result)
+        return result
+
+    # 1. before, 2. fine-tune (checkpointed every iteration), 3. after — on the same episodes
+    before = evaluate("before", args.eval_episodes)
+    print(f"before: success {before['success']:.3f} on {before['episodes']} episodes")
+    policy_path = out / "policy.pt"
+    if policy_path.exists():
+        policy, record = TokenPolicy.load(policy_path), json.loads((out / "record.json").read_text())
+    else:
+        record = finetune(policy, tok, bc["suite"], tasks, cfg, seed=args.seed, checkpoint=out / "rl.ckpt",
+                          resume=args.resume, logger=logger, eval_every=args.eval_every, task_set=task_set,
+                          evaluate=lambda p: evaluate("curve", args.curve_episodes)["success"])
+        report.write_json(out / "record.json", record)
+        policy.save(policy_path)
+    after = evaluate("after", args.eval_episodes)
+    print(f"after:  success {after['success']:.3f} ({record['env_steps']} env steps, {record['iteration']} "
+          f"iterations, {record['seconds']:.0f} s of fine-tuning)")
+
+    results = {
+        "success_before": before["success"], "success_after": after["success"],
+        "success_before_by_task": before["success_by_task"], "success_after_by_task": after["success_by_task"],
+        "episodes": after["episodes"], "env_steps": record["env_steps"], "train_episodes": record["episodes"],
+        "iterations": record["iteration"], "finetune_s": record["seconds"], "wall_s": time.perf_counter() - start,
+        "curve": [{"env_steps": 0, "success": before["success"]}] + record["evals"]
+                 + [{"env_steps": record["env_steps"], "success": after["success"]}],
+        "train_curve": [{"env_steps": h["env_steps"], "success": h["train_success"]} for h in record["history"]],
+        "config": {**asdict(args), "rl": asdict(cfg), "bc": bc}, "versions": package_versions(),
+    }
+    report.write_json(out / "results.json", results)
+    (out / "results.md").write_text(report.rl_table(results))
+    report.plot_rl_curve(results, out / "success_curve.png")
+    print(report.rl_table(results))
+    print(f"results -> {out / 'results.json'} ({results['wall_s']:.0f} s)")
+    return results
+
+
+if __name__ == "__main__":
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    main(tyro.cli(Args))

@@ -1,0 +1,325 @@
+"""Token-space RL fine-tuning of a :class:`~torchrl_oat.policy.TokenPolicy`: GRPO and PPO over id sequences.
+
+A decision is one executed chunk and its action is the id sequence ``[k]``, whose log-probability is the
+sum over its tokens (``k`` may be a prefix: ``RLConfig.num_tokens``). One iteration:
+
+1. TorchRL's ``Collector`` runs the policy in a ``ParallelEnv`` of evaluation envs
+   (:func:`~torchrl_oat.evaluation.make_eval_env`: the episode ends at the first success) and yields
+   ``trajs_per_iter`` *complete* trajectories (``trajs_per_batch``, flat ``"cat"`` layout).
+2. Advantages. **GRPO**: envs come in groups of ``group_size`` that share their seed, so the ``n``-th
+   episode of every member starts from the same initial state; the group id is that episode's reset seed
+   (:data:`GROUP_KEY`). TorchRL's ``MCAdvantage`` holds trajectories until their group is complete and
+   writes ``(R - mean_group) / std_group`` to every decision (groups whose successes are all equal carry no
+   signal and are dropped). **PPO**: a critic (:func:`~torchrl_oat.critic.make_critic`) and GAE over decisions.
+3. ``epochs`` passes of :class:`~torchrl_oat.objectives.TokenPPOLoss` over a replay buffer of the decisions
+   (``SamplerWithoutReplacement`` minibatches), Adam, gradient clipping.
+
+The reward is the sparse success (1 at the decision that succeeds; the episode ends there) or the env's dense
+reward summed over the chunk (``reward="sum"``). Training episodes are seeded apart from the evaluation ones
+(``RL_SEED``). :func:`finetune` checkpoints atomically after every iteration and ``resume=True`` continues.
+
+Examples:
+    >>> import torch
+    >>> from torchrl_oat.normalize import ActionNormalizer
+    >>> from torchrl_oat.tokenizers import BinTokenizer
+    >>> tok = BinTokenizer(ActionNormalizer(-torch.ones(4), torch.ones(4)), horizon=8)
+    >>> policy = TokenPolicy(obs_dim=39, num_tasks=1, vocab_size=tok.vocab_size, num_tokens=tok.num_tokens,
+    ...                      width=32, depth=1)
+    >>> cfg = RLConfig(group_size=2, num_envs=2, trajs_per_iter=2, iterations=1, num_exec=8, max_steps=16,
+    ...                parallel=False, progress=False)
+    >>> run = finetune(policy, tok, "metaworld", ["coffee-pull"], cfg)
+    >>> run["iteration"], run["episodes"] >= 2, run["env_steps"] >= 32
+    (1, True, True)
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from functools import partial
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+from torchrl.envs.utils import ExplorationType
+from torchrl.objectives import ValueEstimators
+from torchrl.objectives.llm import MCAdvantage
+from tqdm.auto import tqdm
+
+from torchrl_oat import keys
+from torchrl_oat.checkpoint import read_payload, write_atomic
+from torchrl_oat.critic import make_critic
+from torchrl_oat.envs import episode_seed, resolve_tasks
+from torchrl_oat.evaluation import make_eval_env
+from torchrl_oat.objectives import TokenPPOLoss
+from torchrl_oat.policy import TokenPolicy
+from torchrl_oat.tokenizers.base import ChunkTokenizer
+from torchrl_oat.transforms import REWARDS
+
+ALGOS = ("grpo", "ppo")
+RL_SEED = 2_000_003
+"""Offset of the training-episode seed streams (evaluation uses ``EVAL_SEED``, demos the run seed)."""
+GROUP_KEY = keys.RESET_SEED
+"""The GRPO group id: members of a group share their env seed, so their ``n``-th episodes share a reset seed."""
+CHECKPOINT_FORMAT = "torchrl_oat.rl/1"
+
+
+@dataclass
+class RLConfig:
+    """Hyper-parameters of :func:`finetune`."""
+
+    algo: str = "grpo"
+    """``grpo`` (group-relative advantages, no critic) or ``ppo`` (critic + GAE)."""
+    num_tokens: int | None = None
+    """``k``, the ids per decision the policy acts (and is trained) with (default: all ``K``)."""
+    reward: str = "success"
+    """``success`` (sparse: 1 at the succeeding decision) or ``sum`` (the env's dense reward summed over the chunk)."""
+    group_size: int = 8
+    """``G``, rollouts per initial state (GRPO; PPO uses independent envs)."""
+    num_envs: int = 16
+    """Envs stepped together (a multiple of ``group_size`` for GRPO)."""
+    trajs_per_iter: int = 64
+    """Complete trajectories collected per iteration."""
+    epochs: int = 4
+    """Passes over an iteration's decisions."""
+    minibatch: int = 128
+    """Decisions per gradient step."""
+    lr: float = 1e-4
+    """Adam learning rate of the policy."""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the critic (PPO)."""
+    clip_low: float = 0.2
+    """Lower ratio clip ``1 - clip_low``."""
+    clip_high: float = 0.28
+    """Upper ratio clip ``1 + clip_high`` (above ``clip_low``: DAPO's clip-higher)."""
+    kl_coef: float = 0.0
+    """Weight of the KL penalty to the frozen starting policy (0: none)."""
+    entropy_coef: float = 0.0
+    """Weight of the entropy bonus (0: none)."""
+    gamma: float = 0.99
+    """Discount per decision (PPO's GAE)."""
+    lmbda: float = 0.95
+    """GAE lambda (PPO)."""
+    grad_clip: float = 1.0
+    """Gradient-norm clipping."""
+    iterations: int = 100
+    """Collect-and-update iterations."""
+    max_seconds: float | None = None
+    """Stop after this much training time (collection + updates, not the evaluations)."""
+    num_exec: int = 16
+    """``n``, actions executed per decision."""
+    max_steps: int | None = None
+    """Simulator steps per episode (default: the suite's)."""
+    parallel: bool = True
+    """``ParallelEnv`` (one process per env) or ``SerialEnv``."""
+    progress: bool = True
+    """Show a tqdm bar."""
+
+    def __post_init__(self):
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
+        if self.reward not in REWARDS:
+            raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {self.reward!r}")
+        if self.algo == "grpo" and (self.group_size < 2 or self.num_envs % self.group_size):
+            raise ValueError(f"GRPO needs group_size >= 2 dividing num_envs, got group_size={self.group_size}, "
+                             f"num_envs={self.num_envs}")
+        for name in ("num_envs", "trajs_per_iter", "epochs", "minibatch", "iterations"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.clip_low < 1 or self.clip_high <= 0:
+            raise ValueError(f"clip_low must be in (0, 1) and clip_high > 0, got {self.clip_low}, {self.clip_high}")
+
+
+def rollout_env(policy: TokenPolicy, tokenizer: ChunkTokenizer, suite: str, tasks: Sequence[str], cfg: RLConfig,
+                *, seed: int = 0, start: int = 0, task_set: Sequence[str] | None = None) -> EnvBase:
+    """The batched training env (:func:`~torchrl_oat.evaluation.make_eval_env` with the RL reward):
+    ``num_envs / G`` groups of ``G`` envs sharing one seed (GRPO; ``G = 1`` for
+    PPO), ``tasks`` assigned to groups in turn (the one-hot ranges over ``task_set``, default ``tasks``).
+    ``start`` (the iteration a run (re)starts at) moves the seed streams, so a resumed run does not replay the
+    episodes it has seen."""
+    size = cfg.group_size if cfg.algo == "grpo" else 1
+    task_set = list(tasks) if task_set is None else list(task_set)
+    factories = [partial(make_eval_env, suite, tasks[g % len(tasks)], tasks=task_set, tokenizer=tokenizer,
+                         horizon=tokenizer.horizon, action_dim=tokenizer.action_dim, num_exec=cfg.num_exec,
+                         obs_horizon=policy.obs_horizon, num_tokens=cfg.num_tokens, max_steps=cfg.max_steps,
+                         reward=cfg.reward,
+                         seed=episode_seed(RL_SEED + seed, g, start))
+                 for g in range(cfg.num_envs // size) for _ in range(size)]
+    if cfg.parallel:
+        return ParallelEnv(len(factories), factories, mp_start_method="fork")
+    return SerialEnv(len(factories), factories)
+
+
+def trajectory_stats(batch: TensorDictBase) -> dict[str, float]:
+    """Episodes, successes, returns and simulator steps of a flat batch of complete trajectories."""
+    done = batch["next", "done"].reshape(-1)
+    episode = done.long().cumsum(0) - done.long()  # [N]: the trajectory of each decision
+    count = int(done.sum())
+    success = batch["next", keys.SUCCESS].reshape(-1)[done].float()  # episodes end at their first success
+    returns = torch.zeros(count).index_add_(0, episode, batch["next", "reward"].reshape(-1))
+    return {"episodes": count, "success": float(success.mean()), "return": float(returns.mean()),
+            "env_steps": int(batch["next", "step_count"].reshape(-1)[done].sum()), "decisions": int(done.numel())}
+
+
+def finetune(
+    policy: TokenPolicy,
+    tokenizer: ChunkTokenizer,
+    suite: str,
+    tasks: str | Sequence[str],
+    cfg: RLConfig,
+    *,
+    seed: int = 0,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
+    logger=None,
+    evaluate: Callable[[TokenPolicy], float] | None = None,
+    eval_every: int = 0,
+    task_set: str | Sequence[str] | None = None,
+) -> dict:
+    """Fine-tune ``policy`` in place with GRPO or PPO on ``tasks``; returns the run's record.
+
+    Args:
+        policy: the policy to improve (e.g. a BC policy); it acts with ``cfg.num_tokens`` ids per decision.
+        tokenizer: decodes its ids in the envs.
+        suite, tasks: the simulator and the task set (the task one-hot ranges over it).
+        cfg: the hyper-parameters.
+        seed: selects the training episodes.
+        checkpoint: where to write the state after every iteration (policy, critic, optimiser, record).
+        resume: continue from ``checkpoint`` if it exists.
+        logger: a TorchRL logger (``rl/*`` scalars per iteration).
+        evaluate: called as ``evaluate(policy) -> success`` every ``eval_every`` iterations (the curve).
+        eval_every: evaluation period in iterations (0: never).
+        task_set: the task set of the policy's one-hot, when ``tasks`` is a part of it (default: ``tasks``).
+
+    Returns:
+        ``{"iteration", "env_steps", "episodes", "seconds", "history": [per-iteration figures],
+        "evals": [{"iteration", "env_steps", "success"}]}``.
+    """
+    task_list = resolve_tasks(suite, tasks)
+    task_set = task_list if task_set is None else resolve_tasks(suite, task_set)
+    if not set(task_list) <= set(task_set):
+        raise ValueError(f"tasks {task_list} are not all in the policy's task set {task_set}")
+    k = cfg.num_tokens or policy.num_tokens
+    if not 1 <= k <= policy.num_tokens or (k != tokenizer.num_tokens and not tokenizer.prefix_decodable):
+        raise ValueError(f"num_tokens={k}: the policy writes 1..{policy.num_tokens} ids and {tokenizer.kind} "
+                         f"decodes {'any prefix' if tokenizer.prefix_decodable else f'exactly {tokenizer.num_tokens}'}")
+    policy.eval()  # no dropout: the recorded log-probs are the ones get_dist recomputes
+    policy.default_num_tokens = k
+    reference = copy.deepcopy(policy).requires_grad_(False) if cfg.kl_coef > 0 else None
+    critic = make_critic(policy, width=policy.config["width"]) if cfg.algo == "ppo" else None
+    loss = TokenPPOLoss(policy, critic, reference=reference, kl_coef=cfg.kl_coef,
+                        clip_epsilon=(cfg.clip_low, cfg.clip_high), entropy_bonus=cfg.entropy_coef > 0,
+                        entropy_coeff=cfg.entropy_coef, normalize_advantage=critic is not None)
+    if critic is not None:
+        loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=cfg.lmbda)
+    params = [{"params": list(policy.parameters()), "lr": cfg.lr}]
+    if critic is not None:
+        params.append({"params": list(critic.parameters()), "lr": cfg.critic_lr})
+    optimizer = torch.optim.Adam(params)
+    record = {"iteration": 0, "env_steps": 0, "episodes": 0, "seconds": 0.0, "history": [], "evals": []}
+    path = Path(checkpoint) if checkpoint is not None else None
+    if resume and path is not None and path.exists():
+        state = read_payload(path, CHECKPOINT_FORMAT, "RL checkpoint")
+        if state["config"] != asdict(cfg):
+            raise ValueError(f"{path} was written with another RL config; remove it or match the config")
+        policy.load_state_dict(state["policy"])
+        if critic is not None:
+            critic.load_state_dict(state["critic"])
+        optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["rng"])
+        record = state["record"]
+    if record["iteration"] >= cfg.iterations or (cfg.max_seconds is not None and record["seconds"] >= cfg.max_seconds):
+        return record
+
+    advantage = None
+    if cfg.algo == "grpo":
+        advantage = MCAdvantage(cfg.group_size, prompt_key=GROUP_KEY, trajectory_return="sum",
+                                keep_return_bounds=(0.0, 1.0) if cfg.reward == "success" else None)
+    env = rollout_env(policy, tokenizer, suite, task_list, cfg, seed=seed, start=record["iteration"],
+                      task_set=task_set)
+    collector = Collector(env, policy, frames_per_batch=cfg.num_envs, total_frames=-1,
+                          trajs_per_batch=cfg.trajs_per_iter, traj_format="cat",
+                          exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
+    bar = tqdm(total=cfg.iterations, initial=record["iteration"], desc=f"rl {cfg.algo} k={k}",
+               disable=not cfg.progress)
+    tick = time.perf_counter()
+    try:
+        for batch in collector:
+            stats = trajectory_stats(batch)
+            data = _advantages(batch, advantage, loss)
+            figures = ppo_update(loss, optimizer, data, cfg) if data is not None else {}
+            record["iteration"] += 1
+            record["env_steps"] += stats["env_steps"]
+            record["episodes"] += stats["episodes"]
+            record["seconds"] += time.perf_counter() - tick
+            figures = {**{f"train_{n}": v for n, v in stats.items()}, **figures,
+                       "trained_decisions": 0 if data is None else data.numel(), "seconds": record["seconds"]}
+            if advantage is not None:  # TorchRL's running counts
+                figures |= {"groups_written": advantage.written_groups, "groups_dropped": advantage.dropped_groups}
+            record["history"].append({"iteration": record["iteration"], "env_steps": record["env_steps"], **figures})
+            if evaluate is not None and eval_every and record["iteration"] % eval_every == 0:
+                record["evals"].append({"iteration": record["iteration"], "env_steps": record["env_steps"],
+                                        "success": evaluate(policy)})
+                figures["eval_success"] = record["evals"][-1]["success"]
+            if logger is not None:
+                for name, value in figures.items():
+                    logger.log_scalar(f"rl/{name}", value, step=record["env_steps"])
+            if path is not None:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                write_atomic({"format": CHECKPOINT_FORMAT, "policy": policy.state_dict(),
+                              "critic": None if critic is None else critic.state_dict(),
+                              "optimizer": optimizer.state_dict(), "rng": torch.get_rng_state(), "record": record,
+                              "config": asdict(cfg)}, path)
+            bar.update(1)
+            bar.set_postfix(success=f"{stats['success']:.2f}", steps=record["env_steps"])
+            done = record["iteration"] >= cfg.iterations
+            if done or (cfg.max_seconds is not None and record["seconds"] >= cfg.max_seconds):
+                break
+            tick = time.perf_counter()
+    finally:
+        bar.close()
+        collector.shutdown()
+    return record
+
+
+def _advantages(batch: TensorDictBase, advantage: MCAdvantage | None, loss: TokenPPOLoss) -> TensorDictBase | None:
+    """GRPO: the decisions of the groups this batch completes (``None`` if none); PPO: GAE over the batch."""
+    if advantage is not None:
+        return advantage.inv(batch.exclude("collector"))
+    with torch.no_grad():
+        return loss.value_estimator(batch)
+
+
+def ppo_update(loss: TokenPPOLoss, optimizer: torch.optim.Optimizer, data: TensorDictBase,
+               cfg: RLConfig) -> dict[str, float]:
+    """``cfg.epochs`` passes of ``cfg.minibatch``-decision steps over ``data`` (a replay buffer sampled without
+    replacement), with gradient clipping; returns the mean of each logged figure and ``updates``."""
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(data.numel()), sampler=SamplerWithoutReplacement(),
+                                    batch_size=cfg.minibatch)
+    buffer.extend(data)
+    sums: dict[str, float] = {}
+    steps = 0
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    for _ in range(cfg.epochs):
+        for minibatch in buffer:
+            out = loss(minibatch)
+            total = sum(v for name, v in out.items() if name.startswith("loss_"))
+            if not math.isfinite(total.item()):
+                raise FloatingPointError(f"RL loss became {total.item()}")
+            optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            out.set("grad_norm", nn.utils.clip_grad_norm_(params, cfg.grad_clip))
+            optimizer.step()
+            for name, value in out.items():
+                if value.numel() == 1:
+                    sums[name] = sums.get(name, 0.0) + float(value.detach())
+            steps += 1
+    return {name: value / steps for name, value in sums.items()} | {"updates": steps}
