@@ -21,7 +21,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
-from torchrl_oat import keys, metrics  # noqa: E402
+from torchrl_oat import keys, metrics, report  # noqa: E402
 from torchrl_oat.demos import load_demos  # noqa: E402
 from torchrl_oat.tokenizers.factory import TRAIN_DEFAULTS, train_config, train_tokenizer  # noqa: E402
 from torchrl_oat.windows import DemoWindows  # noqa: E402
@@ -70,8 +70,7 @@ def main(args: Args) -> None:
     ax.set(yscale="log", xlabel="training minutes (this CPU)", ylabel="validation MSE (normalised)",
            title=f"{args.tokenizer}: {steps} steps")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out.with_suffix(".png"), dpi=120)
+    report.save_figure(fig, out.with_suffix(".png"))
     print(json.dumps(curve[-1]))
 
 

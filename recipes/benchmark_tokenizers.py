@@ -23,7 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
-from torchrl_oat import keys, metrics  # noqa: E402
+from torchrl_oat import keys, metrics, report  # noqa: E402
 from torchrl_oat.demos import load_demos  # noqa: E402
 from torchrl_oat.tokenizers import load_tokenizer  # noqa: E402
 from torchrl_oat.windows import DemoWindows  # noqa: E402
@@ -91,9 +91,7 @@ def plot(results: dict, toks: dict, val_x: torch.Tensor, out: Path) -> None:
             ax.plot([int(k) for k in mse], list(mse.values()), marker="o", label=name)
     ax.set(xscale="log", yscale="log", xlabel="tokens decoded (k)", ylabel="validation MSE (normalised)")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out.with_name(out.stem + "_mse_by_prefix.png"), dpi=120)
-    plt.close(fig)
+    report.save_figure(fig, out.with_name(out.stem + "_mse_by_prefix.png"))
     prefix = [(n, t) for n, t in toks.items() if t.prefix_decodable]
     if not prefix:
         return
@@ -108,9 +106,7 @@ def plot(results: dict, toks: dict, val_x: torch.Tensor, out: Path) -> None:
         ax.set_title(f"dim {d}", fontsize=8)
     axes[0][0].legend(fontsize=6)
     fig.suptitle(f"prefix lab: {name}", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(out.with_name(out.stem + "_prefix_lab.png"), dpi=120)
-    plt.close(fig)
+    report.save_figure(fig, out.with_name(out.stem + "_prefix_lab.png"))
 
 
 def main(args: Args) -> None:

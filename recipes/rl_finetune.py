@@ -135,8 +135,9 @@ def main(args: Args) -> dict:
         "success_before_by_task": before["success_by_task"], "success_after_by_task": after["success_by_task"],
         "episodes": after["episodes"], "env_steps": record["env_steps"], "train_episodes": record["episodes"],
         "iterations": record["iteration"], "finetune_s": record["seconds"], "wall_s": time.perf_counter() - start,
-        "curve": [{"env_steps": 0, "success": before["success"]}] + record["evals"]
-                 + [{"env_steps": record["env_steps"], "success": after["success"]}],
+        "curve": [{"env_steps": 0, "success": before["success"], "episodes": before["episodes"]}]
+                 + [{**e, "episodes": args.curve_episodes * len(tasks)} for e in record["evals"]]
+                 + [{"env_steps": record["env_steps"], "success": after["success"], "episodes": after["episodes"]}],
         "train_curve": [{"env_steps": h["env_steps"], "success": h["train_success"]} for h in record["history"]],
         "config": {**asdict(args), "rl": asdict(cfg), "bc": bc}, "versions": package_versions(),
     }

@@ -108,8 +108,9 @@ def plot_rl_curve(results: dict, path: str | os.PathLike) -> None:
         ax.plot([t["env_steps"] for t in train], smooth, color="C1", alpha=0.8,
                 label=f"training rollouts (mean of {window})")
     curve = results["curve"]
+    sizes = sorted({c.get("episodes", 0) for c in curve})
     ax.plot([c["env_steps"] for c in curve], [c["success"] for c in curve], "o-", color="C0",
-            label="evaluation episodes")
+            label="fixed evaluation episodes (" + " / ".join(map(str, sizes)) + ")")
     ax.set(xlabel="env steps", ylabel="success rate", ylim=(0, 1.05))
     ax.legend()
     save_figure(fig, path)

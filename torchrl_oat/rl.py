@@ -140,18 +140,16 @@ class RLConfig:
 
 def rollout_env(policy: TokenPolicy, tokenizer: ChunkTokenizer, suite: str, tasks: Sequence[str], cfg: RLConfig,
                 *, seed: int = 0, start: int = 0, task_set: Sequence[str] | None = None) -> EnvBase:
-    """The batched training env (:func:`~torchrl_oat.evaluation.make_eval_env` with the RL reward):
-    ``num_envs / G`` groups of ``G`` envs sharing one seed (GRPO; ``G = 1`` for
-    PPO), ``tasks`` assigned to groups in turn (the one-hot ranges over ``task_set``, default ``tasks``).
-    ``start`` (the iteration a run (re)starts at) moves the seed streams, so a resumed run does not replay the
-    episodes it has seen."""
+    """The batched training env (:func:`~torchrl_oat.evaluation.make_eval_env` with the RL reward): ``num_envs / G``
+    groups of ``G`` envs sharing one seed (GRPO; ``G = 1`` for PPO), ``tasks`` assigned to groups in turn (the
+    one-hot ranges over ``task_set``, default ``tasks``). ``start`` (the iteration a run (re)starts at) moves the
+    seed streams, so a resumed run does not replay the episodes it has seen."""
     size = cfg.group_size if cfg.algo == "grpo" else 1
     task_set = list(tasks) if task_set is None else list(task_set)
     factories = [partial(make_eval_env, suite, tasks[g % len(tasks)], tasks=task_set, tokenizer=tokenizer,
                          horizon=tokenizer.horizon, action_dim=tokenizer.action_dim, num_exec=cfg.num_exec,
                          obs_horizon=policy.obs_horizon, num_tokens=cfg.num_tokens, max_steps=cfg.max_steps,
-                         reward=cfg.reward,
-                         seed=episode_seed(RL_SEED + seed, g, start))
+                         reward=cfg.reward, seed=episode_seed(RL_SEED + seed, g, start))
                  for g in range(cfg.num_envs // size) for _ in range(size)]
     if cfg.parallel:
         return ParallelEnv(len(factories), factories, mp_start_method="fork")
