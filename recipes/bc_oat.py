@@ -30,7 +30,7 @@ from torchrl_oat.demos import generate_demos, load_demos, package_versions
 from torchrl_oat.evaluation import evaluate_policy, latency_by_prefix
 from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.tokenizers import load_tokenizer
-from torchrl_oat.tokenizers.factory import KINDS, train_config, train_tokenizer
+from torchrl_oat.tokenizers.factory import KINDS, OAT_REFERENCE, train_config, train_tokenizer
 from torchrl_oat.training import TrainConfig
 from torchrl_oat.windows import DemoWindows
 
@@ -45,6 +45,9 @@ class Args:
     """Successful expert demonstrations per task (the paper's setting: 50)."""
     tokenizer: str = "oat"
     """oat, oatx, quest, bin, fast, or none (a continuous chunk-regression policy, same encoder and budget)."""
+    objective: str = "default"
+    """OAT's nested-dropout objective: default (the package's) or reference (the OAT paper's: one prefix per
+    sample, k uniform over {1, 2, 4, 8})."""
     tokenizer_steps: int | None = None
     """Tokenizer training steps (default: the kind's CPU-sized default)."""
     policy_steps: int = TRAIN_DEFAULTS["steps"]
@@ -81,13 +84,18 @@ def main(args: Args) -> dict:
     start = time.perf_counter()
     if args.tokenizer not in (*KINDS, "none"):
         raise SystemExit(f"--tokenizer must be one of {', '.join(KINDS)}, none; got {args.tokenizer!r}")
+    if args.objective not in ("default", "reference"):
+        raise SystemExit(f"--objective must be default or reference, got {args.objective!r}")
+    if args.objective == "reference" and args.tokenizer != "oat":
+        raise SystemExit(f"--objective reference applies to --tokenizer oat, not {args.tokenizer!r}")
     if args.device != "cpu":
         raise SystemExit(f"--device {args.device!r}: this version trains and evaluates on cpu only")
     if args.quick:
         args.demos_per_task, args.eval_episodes, args.num_envs = 2, 1, 4
         args.tokenizer_steps, args.policy_steps = 20, 20
     tasks_name = args.tasks.replace(",", "+")
-    out = Path(args.out or f"runs/{args.suite}-{tasks_name}-{args.tokenizer}-seed{args.seed}"
+    run_name = args.tokenizer + ("-reference" if args.objective == "reference" else "")
+    out = Path(args.out or f"runs/{args.suite}-{tasks_name}-{run_name}-seed{args.seed}"
                            + ("-quick" if args.quick else ""))
     demos_dir = Path(args.demos_dir or f"runs/demos/{args.suite}-{tasks_name}-{args.demos_per_task}-seed{args.seed}")
     out.mkdir(parents=True, exist_ok=True)
@@ -109,9 +117,12 @@ def main(args: Args) -> dict:
         if tok_path.exists():
             tok = load_tokenizer(tok_path)
         else:
-            overrides = {"bf16": args.bf16} | ({"steps": args.tokenizer_steps} if args.tokenizer_steps else {})
+            reference = OAT_REFERENCE if args.objective == "reference" else {"model": {}, "train": {}}
+            overrides = {"bf16": args.bf16, **reference["train"]} | (
+                {"steps": args.tokenizer_steps} if args.tokenizer_steps else {})
             model = ({"width": 32, "encoder_depth": 1, "decoder_depth": 1} if args.tokenizer in ("oat", "oatx")
                      else {"width": 32}) if args.quick and args.tokenizer in ("oat", "oatx", "quest") else {}
+            model |= reference["model"]
             tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
                                   checkpoint=out / "tokenizer.ckpt", resume=args.resume, logger=logger, **model)
             tok.save(tok_path)

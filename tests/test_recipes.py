@@ -165,3 +165,28 @@ def test_benchmark_latency_recipe(tmp_path):
     assert set(results["latency_ms"]) == {"oat1", "oat2", "oat4", "oat8", "bin"}
     assert all(ms > 0 for ms in results["latency_ms"].values()) and results["tokens"] == {"oat": 8, "bin": 128}
     assert "Bin / OAT8 latency ratio" in stdout
+
+
+def test_benchmark_oat_objectives_recipe(tmp_path):
+    out = tmp_path / "bench"
+    args = ["recipes/benchmark_oat_objectives.py", "--quick", "--seeds", "0", "1", "--tasks", "coffee-pull",
+            "--demos-root", str(tmp_path / "demos"), "--out", str(out),
+            "--variants", "reference", "default", "f1:nested_loss=full+one,lr=1e-3", "x:kind=oatx"]
+    printed = run(*args)
+    summary = json.loads((out / "results.json").read_text())
+    rows = {r["variant"]: r for r in summary["rows"]}
+    assert list(rows) == ["reference", "default", "f1", "x"] and all(r["seeds"] == [0, 1] for r in rows.values())
+    assert set(rows["f1"]["mse"]) == {"1", "2", "4", "8"} and rows["f1"]["full_max_over_min"] >= 1.0
+    runs = {(r["variant"], r["seed"]): r for r in summary["runs"]}
+    assert runs["f1", 0]["model"] == {"nested_loss": "full+one"} and runs["f1", 0]["train"] == {"lr": 1e-3}
+    assert runs["x", 1]["kind"] == "oatx" and len(runs["x", 1]["position_entropy"]) == 8
+    assert summary["machine"]["cpu"] and "| f1 | 2 |" in printed and (out / "results.md").exists()
+    # every (variant, seed) is kept: a rerun trains nothing and gives the same table
+    again = run(*args)
+    assert json.loads((out / "results.json").read_text())["runs"] == summary["runs"] and "| f1 | 2 |" in again
+
+
+def test_benchmark_oat_objectives_rejects_bad_variants(tmp_path):
+    proc = subprocess.run([sys.executable, "recipes/benchmark_oat_objectives.py", "--variants", "a:lr", "--out",
+                           str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "is not field=value" in proc.stderr

@@ -17,7 +17,7 @@ from torchrl_oat.tokenizers import (
     load_tokenizer,
 )
 from torchrl_oat.tokenizers.fsq import FSQ
-from torchrl_oat.tokenizers.oat import prefix_lengths, register_mask
+from torchrl_oat.tokenizers.oat import prefix_lengths, prefix_probabilities, register_mask
 
 KINDS = ["oat", "oatx", "quest", "bin", "fast"]
 
@@ -27,7 +27,7 @@ def smooth_chunks(n, horizon, dim, seed=0):
     return torch.cumsum(torch.randn(n, horizon, dim, generator=g) * 0.1, dim=1).clamp(-1, 1)
 
 
-def make(kind, horizon=32, dim=4, num_tokens=8):
+def make(kind, horizon=32, dim=4, num_tokens=8, **config):
     norm = ActionNormalizer(-torch.ones(dim), torch.ones(dim))
     torch.manual_seed(0)
     if kind in ("oat", "oatx", "quest"):
@@ -35,7 +35,7 @@ def make(kind, horizon=32, dim=4, num_tokens=8):
         if kind == "quest":
             tok = QueSTTokenizer(norm, horizon, **small)
         else:
-            tok = REGISTRY[kind](norm, horizon, num_tokens=num_tokens, **small)
+            tok = REGISTRY[kind](norm, horizon, num_tokens=num_tokens, **(small | config))
         with torch.no_grad():  # leave the zero-initialised heads: an untrained model would decode zeros
             for p in tok.parameters():
                 p.add_(torch.randn_like(p) * 0.05)
@@ -284,3 +284,147 @@ def test_fast_dct_orders_frequencies_first():
     tok = make("fast")
     coef = tok._coefficients(torch.full((1, 32, 4), 0.5))
     assert (coef[0, :4] == round(0.5 * math.sqrt(32) * 10)).all() and (coef[0, 4:] == 0).all()
+
+
+def test_prefix_probabilities_follow_the_power():
+    lengths = torch.tensor([1, 2, 4, 8])
+    assert torch.allclose(prefix_probabilities(lengths, 0.0), torch.full((4,), 0.25))
+    assert torch.allclose(prefix_probabilities(lengths, 2.0), torch.tensor([1, 4, 16, 64]) / 85.0)
+    tok = make("oat", nested_power=1.0)
+    torch.manual_seed(0)
+    draws = tok.sample_prefix(20_000)
+    shares = torch.stack([(draws == k).float().mean() for k in (1, 2, 4, 8)])
+    assert torch.allclose(shares, prefix_probabilities(lengths, 1.0), atol=0.01)
+    assert set(tok.sample_prefix(2000, shorter=True).tolist()) == {1, 2, 4}
+
+
+@pytest.mark.parametrize(("loss", "rows"), [("one", 1), ("full+one", 2), ("all", 4)])
+def test_nested_loss_modes_decode_each_sample_at_their_prefixes(loss, rows, monkeypatch):
+    tok = make("oat", nested_loss=loss).train()
+    prefixes = tok.training_prefixes(5)
+    assert prefixes.shape == (rows, 5)
+    if loss == "full+one":
+        assert (prefixes[0] == 8).all() and (prefixes[1] < 8).all()
+    if loss == "all":
+        assert prefixes[:, 0].tolist() == [1, 2, 4, 8]
+    seen = []
+    real = tok.reconstruct
+    monkeypatch.setattr(tok, "reconstruct",
+                        lambda codes, keep=None: seen.append((codes.shape, keep)) or real(codes, keep))
+    loss_value, _ = tok.loss(smooth_chunks(5, 32, 4))
+    (shape, keep), = seen
+    assert shape == (rows * 5, 8, 4) and keep.shape == (rows * 5,)
+    assert loss_value.ndim == 0 and torch.isfinite(loss_value)
+
+
+def test_nested_warmup_trains_the_full_length_first():
+    tok = make("oat", nested_warmup=0.25).train()
+    assert tok.training_prefixes(4) is not None, "outside a fit loop the curriculum is over"
+    tok.set_progress(0.0)
+    assert tok.training_prefixes(4) is None
+    tok.set_progress(0.2499)
+    assert tok.training_prefixes(4) is None
+    tok.set_progress(0.25)
+    assert tok.training_prefixes(4).shape == (1, 4)
+
+
+def test_fit_drives_the_curriculum(monkeypatch):
+    from torchrl_oat.training import TrainConfig, fit
+
+    tok = make("oat", nested_warmup=0.5)
+    seen = []
+    real = tok.training_prefixes
+    monkeypatch.setattr(tok, "training_prefixes", lambda b: seen.append(real(b) is None) or real(b))
+    fit(tok, lambda: smooth_chunks(4, 32, 4), TrainConfig(steps=6, warmup=1, progress=False))
+    assert seen == [True, True, True, False, False, False]
+
+
+def test_bad_nested_options_raise():
+    with pytest.raises(ValueError, match="nested_loss"):
+        make("oat", nested_loss="both")
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="nested_warmup"):
+            make("oat", nested_warmup=bad)
+
+
+@pytest.mark.parametrize("training", [False, True])
+def test_decoder_shares_the_constant_first_self_attention(training):
+    """The first decoder block's self-attention over the fixed queries is computed once for the whole batch:
+    the result (and its gradient) equals running every block on every sample."""
+    tok = make("oat").train(training)
+    dec = tok.decoder
+    slots = torch.randn(5, 8, 32, requires_grad=True)
+    x = dec.queries.expand(5, -1, -1)
+    for block in dec.blocks:
+        x = block(x, mask=dec.mask, context=slots)
+    plain = dec.head(dec.norm(x))
+    fast = dec(slots)
+    assert torch.allclose(fast, plain, atol=1e-6)
+    (g_plain,) = torch.autograd.grad(plain.square().sum(), slots)
+    (g_fast,) = torch.autograd.grad(fast.square().sum(), slots)
+    assert torch.allclose(g_fast, g_plain, atol=1e-5)
+
+
+def test_final_encoder_block_computes_only_the_registers():
+    tok = make("oat").train()
+    h = torch.randn(3, 40, 32)
+    block = tok.encoder[-1]
+    assert torch.allclose(block(h, mask=tok.enc_mask, last=8), block(h, mask=tok.enc_mask)[:, -8:], atol=1e-6)
+    with torch.no_grad():  # the inference path (SDPA) too
+        assert torch.allclose(block(h, mask=tok.enc_mask, last=8), block(h, mask=tok.enc_mask)[:, -8:], atol=1e-6)
+    with pytest.raises(ValueError, match="encoder_depth"):
+        make("oat", encoder_depth=0)
+
+
+def test_nested_encoder_grad_scales_what_short_prefixes_teach_the_encoder(monkeypatch):
+    x = smooth_chunks(6, 32, 4)
+    grads = {}
+    for factor in (1.0, 0.5, 0.0):
+        tok = make("oat", nested_encoder_grad=factor).train()
+        monkeypatch.setattr(tok, "training_prefixes", lambda b: torch.full((1, b), 2))  # every row shorter than K
+        tok.loss(x)[0].backward()
+        grads[factor] = (tok.action_embed.weight.grad.clone(), tok.decoder.head.weight.grad.clone())
+    assert torch.allclose(grads[0.5][0], 0.5 * grads[1.0][0], atol=1e-7)  # the encoder's share is scaled
+    assert torch.count_nonzero(grads[0.0][0]) == 0 and torch.count_nonzero(grads[1.0][0]) > 0
+    assert torch.allclose(grads[0.0][1], grads[1.0][1])  # the decoder learns the same either way
+    tok = make("oat", nested_encoder_grad=0.0).train()
+    monkeypatch.setattr(tok, "training_prefixes", lambda b: torch.full((1, b), 8))  # the full length is untouched
+    tok.loss(x)[0].backward()
+    assert torch.count_nonzero(tok.action_embed.weight.grad) > 0
+    with pytest.raises(ValueError, match="nested_encoder_grad"):
+        make("oat", nested_encoder_grad=1.5)
+
+
+@pytest.mark.parametrize("mode", ["pow2", "uniform"])
+@pytest.mark.parametrize("loss", ["one", "full+one", "all"])
+def test_every_mode_masks_only_a_suffix(mode, loss):
+    """Whatever the objective, each decoded row keeps a prefix 1 <= k <= K from the support and masks the rest."""
+    tok = make("oat", nested_mode=mode, nested_loss=loss, nested_power=1.0).train()
+    torch.manual_seed(0)
+    keep = tok.training_prefixes(500)
+    assert set(keep.unique().tolist()) <= set(tok.prefix_choices.tolist())
+    codes, _ = tok.latents(smooth_chunks(4, 32, 4))
+    row_keep = keep[:, :4].reshape(-1)
+    rows = codes.repeat(keep.shape[0], 1, 1)
+    changed = rows.clone()
+    for row, k in enumerate(row_keep.tolist()):
+        changed[row, k:] = -rows[row, k:] + 0.3
+    assert torch.allclose(tok.reconstruct(changed, row_keep), tok.reconstruct(rows, row_keep))
+
+
+def test_attention_slot_masking_decodes_a_prefix_from_its_slots_alone():
+    tok = make("oat", slot_masking="attention").eval()
+    codes, _ = tok.latents(smooth_chunks(3, 32, 4))
+    keep = torch.tensor([1, 3, 8])
+    changed = codes.clone()
+    for row, k in enumerate(keep.tolist()):
+        changed[row, k:] = -codes[row, k:] + 0.3
+    out = tok.reconstruct(codes, keep)
+    assert torch.allclose(tok.reconstruct(changed, keep), out, atol=1e-6) and torch.isfinite(out).all()
+    assert torch.allclose(tok.reconstruct(codes, torch.full((3,), 8)), tok.reconstruct(codes), atol=1e-6)
+    with torch.enable_grad():  # the written-out training path agrees with the SDPA inference path
+        assert torch.allclose(tok.reconstruct(codes, keep), out, atol=1e-5)
+    ids = tok.encode(smooth_chunks(2, 32, 4))
+    assert torch.isfinite(tok.decode(ids[:, :1])).all()
+    with pytest.raises(ValueError, match="slot_masking"):
+        make("oat", slot_masking="zeros")

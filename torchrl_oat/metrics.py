@@ -37,14 +37,31 @@ def prefix_lengths_for(tok: ChunkTokenizer, prefixes: Sequence[int] = PREFIXES) 
     return [k for k in prefixes if k <= tok.num_tokens] if tok.prefix_decodable else []
 
 
-def mse_by_prefix(tok: ChunkTokenizer, x: torch.Tensor, prefixes: Sequence[int] = PREFIXES) -> dict[str, float]:
+def mse_by_prefix(tok: ChunkTokenizer, x: torch.Tensor, prefixes: Sequence[int] = PREFIXES,
+                  steps: int | None = None) -> dict[str, float]:
     """Normalised MSE of ``x [N, H, D]`` reconstructed from the first ``k`` ids, per ``k`` (``"full"`` if the
-    tokenizer is not prefix-decodable)."""
+    tokenizer is not prefix-decodable); ``steps`` scores only the first so many actions of each chunk (the part
+    a policy executes)."""
     ids = _batched(tok.encode_normalized, x)
+
+    def mse(recon: torch.Tensor) -> float:
+        return ((recon - x)[:, :steps] ** 2).mean().item()
+
     if not tok.prefix_decodable:
-        return {"full": ((_batched(tok.decode_normalized, ids) - x) ** 2).mean().item()}
-    return {str(k): ((_batched(tok.decode_normalized, ids[:, :k]) - x) ** 2).mean().item()
-            for k in prefix_lengths_for(tok, prefixes)}
+        return {"full": mse(_batched(tok.decode_normalized, ids))}
+    return {str(k): mse(_batched(tok.decode_normalized, ids[:, :k])) for k in prefix_lengths_for(tok, prefixes)}
+
+
+def position_entropy(tok: ChunkTokenizer, x: torch.Tensor) -> list[float]:
+    """Normalised entropy of the ids at each position ``[K]`` over chunks ``x [N, H, D]`` (fixed-length
+    tokenizers): a position whose entropy sits near 0 carries almost nothing (a collapsed register)."""
+    ids = _batched(tok.encode_normalized, x)
+    out = []
+    for column in ids.T:
+        p = torch.bincount(column, minlength=tok.vocab_size).double() / column.numel()
+        p = p[p > 0]
+        out.append((-(p * p.log()).sum() / math.log(tok.vocab_size)).item())
+    return out
 
 
 def raw_mse(tok: ChunkTokenizer, chunk: torch.Tensor) -> float:

@@ -17,9 +17,11 @@ from __future__ import annotations
 import json
 import math
 import os
+import platform
 from pathlib import Path
 
 import matplotlib
+import torch
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -27,11 +29,24 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 def write_json(path: str | os.PathLike, obj) -> None:
     """Write ``obj`` as indented JSON, atomically (a temp file, then a rename)."""
+    write_text(path, json.dumps(obj, indent=2))
+
+
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` atomically (a temp file, then a rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
+    tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def machine() -> dict:
+    """What a timing or a bf16 result depends on: the CPU model, whether it has AMX, cores and torch threads."""
+    info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    cpu = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")),
+               platform.processor() or platform.machine())
+    return {"cpu": cpu, "amx": "amx_bf16" in info, "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads()}
 
 
 def save_figure(fig, path: str | os.PathLike) -> None:

@@ -2,7 +2,8 @@
 tqdm progress, a TorchRL logger, periodic atomic checkpoints and resume.
 
 A model trains if it has ``loss(batch) -> (loss, info)`` or is a TorchRL ``LossModule`` (the sum of its
-``loss_*`` outputs is minimised); ``batches`` is any callable returning the next
+``loss_*`` outputs is minimised); a model with ``set_progress(fraction)`` is told ``step / steps`` before each
+step (a curriculum); ``batches`` is any callable returning the next
 batch (e.g. a replay buffer's ``sample``). The EMA copy (``torch.optim.swa_utils.AveragedModel`` with the
 reference's power schedule) is what evaluation should use; :func:`fit` returns it.
 
@@ -161,6 +162,8 @@ def fit(
     while step < cfg.steps and (cfg.max_seconds is None or elapsed < cfg.max_seconds):
         tick = time.perf_counter()
         batch = batches()
+        if hasattr(model, "set_progress"):  # a curriculum (OAT's nested-dropout warm-up) follows the run
+            model.set_progress(step / cfg.steps)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
             loss, info = _objective(model, batch)
         if not math.isfinite(loss.item()):

@@ -20,8 +20,10 @@ KINDS = ("oat", "oatx", "quest", "bin", "fast")
 
 MODEL_DEFAULTS: dict[str, dict[str, Any]] = {
     # the paper's architecture (K=8, FSQ [8,5,5,5], 2 encoder + 4 decoder layers, 4 heads) at width 128 and
-    # without dropout: what trains furthest in a few CPU minutes (FACTS §6)
-    "oat": {"width": 128, "dropout": 0.0},
+    # without dropout: what trains furthest in a few CPU minutes. OAT trains its first third as OAT× (a
+    # curriculum), then with the reference's nested dropout: over two seeds at this budget its k = 8 MSE is
+    # ~18% lower and steadier than with nested dropout from the start (docs/tokenizers.md)
+    "oat": {"width": 128, "dropout": 0.0, "nested_warmup": 1 / 3},
     "oatx": {"width": 128, "dropout": 0.0},
     "quest": {"width": 128, "dropout": 0.0},
     "bin": {},
@@ -35,6 +37,13 @@ TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
     "quest": {"steps": 2400, "lr": 3e-3, "warmup": 50, "weight_decay": 1e-4},
 }
 BATCH_SIZE = 64
+# The OAT reference's nested-dropout objective (one prefix per sample, k uniform over {1, 2, 4, 8}, from the
+# first step), kept by name so the paper's setting stays reproducible: ``build_tokenizer("oat", ...,
+# **OAT_REFERENCE["model"])``.
+OAT_REFERENCE: dict[str, dict[str, Any]] = {
+    "model": {"nested_mode": "pow2", "nested_power": 0.0, "nested_loss": "one", "nested_warmup": 0},
+    "train": {},
+}
 
 
 def build_tokenizer(kind: str, normalizer: ActionNormalizer, horizon: int, **overrides) -> ChunkTokenizer:

@@ -1,6 +1,6 @@
 """Small pre-norm transformer blocks shared by the learned tokenizers (OAT, QueST).
 
-Written out rather than taken from ``nn.TransformerEncoderLayer`` for two measured CPU reasons (FACTS §6):
+Written out rather than taken from ``nn.TransformerEncoderLayer`` for two reasons measured on a 2-core CPU:
 the backward pass of ``F.scaled_dot_product_attention`` is very slow under bf16 autocast on this CPU, so
 attention is spelled out (matmul, softmax, matmul) when gradients flow (SDPA serves inference); and
 dropout's per-element random numbers cost 30-40% of a step, so dropout here draws one Bernoulli per
@@ -59,11 +59,16 @@ class Attention(nn.Module):
         self.out = nn.Linear(dim, dim)
 
     def forward(self, x: torch.Tensor, context: torch.Tensor | None = None,
-                mask: torch.Tensor | None = None) -> torch.Tensor:
+                mask: torch.Tensor | None = None, last: int | None = None) -> torch.Tensor:
+        """``last`` (self-attention): only the last so many positions query (all are keys); the output has
+        ``last`` positions."""
         B, T, d = x.shape
         h = self.heads
         if context is None:
             q, k, v = self.qkv(x).view(B, T, 3, h, d // h).permute(2, 0, 3, 1, 4)  # 3 x [B, h, T, d/h]
+            if last is not None:
+                q, T = q[:, :, -last:], last  # [B, h, last, d/h]
+                mask = None if mask is None else mask[-last:]
         else:
             S = context.shape[1]
             q = self.q(x).view(B, T, h, d // h).transpose(1, 2)  # [B, h, T, d/h]
@@ -91,8 +96,18 @@ class Block(nn.Module):
         self.drop = RowDropout(dropout)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, context: torch.Tensor | None = None,
-                context_mask: torch.Tensor | None = None) -> torch.Tensor:
-        x = x + self.drop(self.attn(self.norm1(x), mask=mask))
+                context_mask: torch.Tensor | None = None, last: int | None = None) -> torch.Tensor:
+        """``last``: compute only the last so many positions' outputs (all positions are attended to)."""
+        return self.attend_context(self.self_attend(x, mask, last), context, context_mask)
+
+    def self_attend(self, x: torch.Tensor, mask: torch.Tensor | None = None, last: int | None = None) -> torch.Tensor:
+        """The self-attention half: ``x + attn(norm(x))`` (for the last ``last`` positions only, if given)."""
+        y = self.attn(self.norm1(x), mask=mask, last=last)
+        return (x if last is None else x[:, -last:]) + self.drop(y)
+
+    def attend_context(self, x: torch.Tensor, context: torch.Tensor | None = None,
+                       context_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """The rest: cross-attention to ``context`` (if the block has it), then the feed-forward."""
         if self.cross is not None:
             x = x + self.drop(self.cross(self.norm_x(x), context=context, mask=context_mask))
         return x + self.drop(self.ff(self.norm2(x)))
@@ -128,11 +143,17 @@ class ChunkDecoder(nn.Module):
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
-    def forward(self, slots: torch.Tensor) -> torch.Tensor:
+    def forward(self, slots: torch.Tensor, context_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """``context_mask``: additive, broadcast to ``[B, heads, H, K]`` (e.g. ``[B, 1, 1, K]``: hidden slots)."""
         B = slots.shape[0]
-        x = self.queries.expand(B, -1, -1)  # [B, H, d]
-        for block in self.blocks:
-            x = block(x, mask=self.mask, context=slots)
+        first, *rest = self.blocks
+        if first.drop.p and self.training:  # dropout differs per sample: no shared first half
+            x = first.self_attend(self.queries.expand(B, -1, -1), self.mask)  # [B, H, d]
+        else:  # the queries are constants, so the first self-attention is the same for every sample
+            x = first.self_attend(self.queries[None], self.mask).expand(B, -1, -1)  # [B, H, d]
+        x = first.attend_context(x, context=slots, context_mask=context_mask)
+        for block in rest:
+            x = block(x, mask=self.mask, context=slots, context_mask=context_mask)
         return self.head(self.norm(x))  # [B, H, D]
 
 

@@ -6,9 +6,25 @@ to registers) and register ``i`` attends to all actions and registers ``0..i`` (
 A zero-initialised head maps each register to the FSQ latent (``C`` dims), and FSQ gives one id per register.
 
 Decoder: the ``K`` latents are embedded (linear + sin/cos slot embedding); ``H`` fixed time queries, causal
-among themselves, cross-attend to them. Nested dropout keeps a prefix of ``k`` slots per sample (``k`` from
-{1, 2, 4, ..., K} in ``pow2`` mode, 1..K in ``uniform``) and replaces the rest by one learned mask vector, so
-early tokens carry the coarse structure and any prefix decodes. Decoding ``k < K`` ids does the same.
+among themselves, cross-attend to them. Nested dropout keeps a prefix of ``k`` slots and replaces the rest by
+one learned mask vector, so early tokens carry the coarse structure and any prefix decodes. Decoding ``k < K``
+ids does the same.
+
+The nested-dropout objective has four knobs (the reference's: ``pow2``, power 0, ``"one"``, no warm-up):
+
+- ``nested_mode``: the prefix lengths drawn from, {1, 2, 4, ..., K} (``"pow2"``) or 1..K (``"uniform"``);
+- ``nested_power``: ``P(k) ∝ k ** power`` over them (0: uniform; larger values favour the full length);
+- ``nested_loss``: how many prefixes each sample is decoded at — ``"one"`` drawn ``k``; ``"full+one"`` the full
+  length and one drawn ``k < K`` (the loss averages both; the encoder runs once, the decoder on ``2B`` rows);
+  ``"all"`` every length of the support (Matryoshka-style, ``len(support)`` decoder rows per sample);
+- ``nested_encoder_grad``: the factor on the gradient that reconstructions from a shorter prefix send into
+  the encoder (1: the reference; 0: the encoder learns from the full length alone and only the decoder learns
+  to decode prefixes) — how hard the order is pressed on the code;
+- ``slot_masking``: how a dropped slot is hidden — ``"token"`` (the reference) replaces it by the learned mask
+  vector; ``"attention"`` removes it from the decoder's cross-attention, so a prefix is decoded from exactly its
+  ``k`` slots and the full length sees no mask vectors;
+- ``nested_warmup``: the share of the training run trained as OAT× (every sample at the full length) before
+  nested dropout switches on — a curriculum. The fit loop reports progress through :meth:`set_progress`.
 
 Examples:
     >>> import torch
@@ -36,6 +52,8 @@ from torchrl_oat.tokenizers.fsq import FSQ
 from torchrl_oat.tokenizers.layers import Block, ChunkDecoder, additive, ff_width, sincos
 
 NESTED_MODES = ("pow2", "uniform")
+NESTED_LOSSES = ("one", "full+one", "all")
+SLOT_MASKINGS = ("token", "attention")
 
 
 def register_mask(horizon: int, num_tokens: int) -> torch.Tensor:
@@ -66,6 +84,17 @@ def prefix_lengths(num_tokens: int, mode: str) -> torch.Tensor:
     raise ValueError(f"nested_mode must be one of {NESTED_MODES}, got {mode!r}")
 
 
+def prefix_probabilities(lengths: torch.Tensor, power: float) -> torch.Tensor:
+    """``P(k) ∝ k ** power`` over the prefix lengths (power 0: uniform).
+
+    Examples:
+        >>> prefix_probabilities(torch.tensor([1, 2, 4, 8]), 1.0)
+        tensor([0.0667, 0.1333, 0.2667, 0.5333])
+    """
+    weights = lengths.double() ** power
+    return (weights / weights.sum()).float()
+
+
 class OATTokenizer(ChunkTokenizer):
     """The OAT tokenizer (``kind="oat"``); ``nested_dropout=False`` gives OAT× (``kind="oatx"``).
 
@@ -80,7 +109,12 @@ class OATTokenizer(ChunkTokenizer):
         heads: attention heads (4).
         dropout: dropout rate (the paper: 0.1; 0 by default here, see :mod:`~torchrl_oat.tokenizers.layers`).
         nested_dropout: train with nested dropout (OAT) or without (OAT×).
-        nested_mode: ``"pow2"`` or ``"uniform"`` prefix-length distribution.
+        nested_mode: ``"pow2"`` or ``"uniform"``: the prefix lengths nested dropout draws from.
+        nested_power: ``P(k) ∝ k ** nested_power`` over those lengths.
+        nested_loss: ``"one"``, ``"full+one"`` or ``"all"`` prefixes decoded per sample (see the module).
+        nested_encoder_grad: gradient factor of the shorter-prefix reconstructions into the encoder.
+        slot_masking: ``"token"`` or ``"attention"`` (see the module).
+        nested_warmup: share of the training run (in [0, 1)) without nested dropout before it switches on.
 
     Shape:
         - ``encode``: ``[*B, H, D]`` → ``[*B, K]``; ``decode``: ``[*B, k]`` → ``[*B, H, D]``, 1 ≤ k ≤ K.
@@ -93,14 +127,30 @@ class OATTokenizer(ChunkTokenizer):
     def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, *, num_tokens: int = 8,
                  levels: Sequence[int] = (8, 5, 5, 5), width: int = 256, encoder_depth: int = 2,
                  decoder_depth: int = 4, heads: int = 4, dropout: float = 0.0, nested_dropout: bool = True,
-                 nested_mode: str = "pow2"):
+                 nested_mode: str = "pow2", nested_power: float = 0.0, nested_loss: str = "one",
+                 nested_encoder_grad: float = 1.0, slot_masking: str = "token", nested_warmup: float = 0.0):
         config = dict(num_tokens=num_tokens, levels=list(levels), width=width, encoder_depth=encoder_depth,
                       decoder_depth=decoder_depth, heads=heads, dropout=dropout, nested_dropout=nested_dropout,
-                      nested_mode=nested_mode)
+                      nested_mode=nested_mode, nested_power=nested_power, nested_loss=nested_loss,
+                      nested_encoder_grad=nested_encoder_grad, slot_masking=slot_masking,
+                      nested_warmup=nested_warmup)
         super().__init__(normalizer, horizon, config)
         if num_tokens < 1:
             raise ValueError(f"num_tokens must be >= 1, got {num_tokens}")
+        if encoder_depth < 1 or decoder_depth < 1:
+            raise ValueError(f"encoder_depth and decoder_depth must be >= 1, got {encoder_depth}, {decoder_depth}")
+        if nested_loss not in NESTED_LOSSES:
+            raise ValueError(f"nested_loss must be one of {NESTED_LOSSES}, got {nested_loss!r}")
+        if not 0.0 <= nested_warmup < 1.0:
+            raise ValueError(f"nested_warmup must lie in [0, 1) (a share of the training run), got {nested_warmup}")
         self.K, self.nested_dropout = num_tokens, nested_dropout
+        if not 0.0 <= nested_encoder_grad <= 1.0:
+            raise ValueError(f"nested_encoder_grad must lie in [0, 1], got {nested_encoder_grad}")
+        if slot_masking not in SLOT_MASKINGS:
+            raise ValueError(f"slot_masking must be one of {SLOT_MASKINGS}, got {slot_masking!r}")
+        self.nested_loss, self.nested_warmup, self.slot_masking = nested_loss, nested_warmup, slot_masking
+        self.nested_encoder_grad = nested_encoder_grad
+        self.progress = 1.0  # share of the training run done; set by the fit loop (a custom loop may leave it)
         self.fsq = FSQ(levels)
         D, d, C = self.action_dim, width, self.fsq.dim
         # encoder
@@ -117,7 +167,9 @@ class OATTokenizer(ChunkTokenizer):
         self.latent_embed = nn.Linear(C, d)
         self.register_buffer("slot_embed", sincos(num_tokens, d), persistent=False)  # [K, d]
         self.mask_token = nn.Parameter(torch.randn(d) * 0.02)
-        self.register_buffer("prefix_choices", prefix_lengths(num_tokens, nested_mode), persistent=False)
+        lengths = prefix_lengths(num_tokens, nested_mode)
+        self.register_buffer("prefix_choices", lengths, persistent=False)
+        self.register_buffer("prefix_probs", prefix_probabilities(lengths, nested_power), persistent=False)
         self.decoder = ChunkDecoder(horizon, D, d, decoder_depth, heads, ff_width(d), dropout)
 
     @property
@@ -134,28 +186,59 @@ class OATTokenizer(ChunkTokenizer):
         B, H, _ = x.shape
         h = self.action_embed(x) + self.time_embed  # [B, H, d]
         h = torch.cat([h, self.registers.expand(B, -1, -1).to(h.dtype)], dim=1)  # [B, H + K, d]
-        for block in self.encoder:
+        *first, final = self.encoder
+        for block in first:
             h = block(h, mask=self.enc_mask)
-        z = self.to_latent(self.enc_norm(h[:, H:]))  # [B, K, C]
+        h = final(h, mask=self.enc_mask, last=self.K)  # [B, K, d]: only the registers' outputs are used
+        z = self.to_latent(self.enc_norm(h))  # [B, K, C]
         return self.fsq(z)
 
     def reconstruct(self, codes: torch.Tensor, keep: torch.Tensor | None = None) -> torch.Tensor:
         """Codes ``[B, K, C]`` → normalised chunk ``[B, H, D]``, keeping the first ``keep [B]`` slots."""
         slots = self.latent_embed(codes) + self.slot_embed  # [B, K, d]
-        if keep is not None:
-            masked = torch.arange(self.K, device=codes.device) >= keep[:, None]  # [B, K], a suffix
-            slots = torch.where(masked[..., None], self.mask_token.to(slots.dtype), slots)
-        return self.decoder(slots)
+        if keep is None:
+            return self.decoder(slots)
+        masked = torch.arange(self.K, device=codes.device) >= keep[:, None]  # [B, K], a suffix
+        if self.slot_masking == "attention":
+            hidden = torch.zeros(masked.shape, device=codes.device).masked_fill(masked, float("-inf"))
+            return self.decoder(slots, context_mask=hidden[:, None, None, :])  # [B, 1, 1, K] over heads, queries
+        return self.decoder(torch.where(masked[..., None], self.mask_token.to(slots.dtype), slots))
 
-    def sample_prefix(self, batch: int) -> torch.Tensor:
-        """Nested dropout: a kept prefix length per sample ``[B]``."""
-        return self.prefix_choices[torch.randint(len(self.prefix_choices), (batch,))]
+    def sample_prefix(self, batch: int, shorter: bool = False) -> torch.Tensor:
+        """Nested dropout: a kept prefix length per sample ``[B]`` (``shorter``: only lengths below ``K``)."""
+        probs = self.prefix_probs[:-1] if shorter else self.prefix_probs  # the support ends with K
+        return self.prefix_choices[torch.multinomial(probs, batch, replacement=True)]
+
+    def set_progress(self, fraction: float) -> None:
+        """Tell the curriculum how far training is (``step / steps``; called by the fit loop every step)."""
+        self.progress = fraction
+
+    def training_prefixes(self, batch: int) -> torch.Tensor | None:
+        """The prefix lengths the loss decodes each sample at, ``[P, B]`` (``P`` = 1, 2 or the support size);
+        ``None`` when this step trains the full length alone (OAT×, or during ``nested_warmup``)."""
+        if not self.nested_dropout or self.progress < self.nested_warmup or len(self.prefix_choices) == 1:
+            return None
+        if self.nested_loss == "one":
+            return self.sample_prefix(batch)[None]
+        if self.nested_loss == "full+one":
+            full = torch.full((1, batch), self.K, device=self.prefix_choices.device)
+            return torch.cat([full, self.sample_prefix(batch, shorter=True)[None]])
+        return self.prefix_choices[:, None].expand(-1, batch)  # "all"
 
     def loss(self, x: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        """Training loss on a normalised batch ``[B, H, D]``: MSE of the nested-dropout reconstruction."""
+        """Training loss on a normalised batch ``[B, H, D]``: MSE of the nested-dropout reconstructions."""
         codes, _ = self.latents(x)
-        keep = self.sample_prefix(x.shape[0]) if self.nested_dropout else None
-        loss = F.mse_loss(self.reconstruct(codes, keep).float(), x)
+        keep = self.training_prefixes(x.shape[0])  # [P, B] or None
+        if keep is None:
+            loss = F.mse_loss(self.reconstruct(codes).float(), x)
+        else:  # every (prefix, sample) pair in one decoder pass over P * B rows
+            P, keep = keep.shape[0], keep.reshape(-1)
+            codes = codes.repeat(P, 1, 1)  # [P * B, K, C]
+            if self.nested_encoder_grad != 1.0:  # shorter prefixes press on the encoder by this factor only
+                scaled = codes.detach() + self.nested_encoder_grad * (codes - codes.detach())
+                codes = torch.where((keep < self.K)[:, None, None], scaled, codes)
+            recon = self.reconstruct(codes, keep)  # [P * B, H, D]
+            loss = F.mse_loss(recon.float(), x.repeat(P, 1, 1))
         return loss, {"mse": loss.item()}
 
     # -- ChunkTokenizer ------------------------------------------------------------------------------

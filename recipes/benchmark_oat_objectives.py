@@ -1,0 +1,187 @@
+"""OAT training recipes compared at the same wall-time budget, over seeds: fidelity, order, stability, speed.
+
+    python recipes/benchmark_oat_objectives.py --seeds 0 1 2 \\
+        --variants reference "default:" "oatx:kind=oatx" "warmup:nested_warmup=800" \\
+        --out runs/bench/oat_objectives
+
+A variant is ``name:field=value,...`` over the default OAT tokenizer: fields of :class:`TrainConfig` (``lr``,
+``steps``...) set the training, any other field the tokenizer (``nested_loss=full+one``, ``width=96``,
+``kind=oatx``...); ``reference`` is the OAT reference's objective and ``default`` the package default. Every
+variant gets the wall time of the first one's ``steps``: its per-step cost is timed first and its step count
+scaled to match (the cosine schedule spans the scaled count). Seeds run in turn (each on its own demos,
+generated if missing), each (variant, seed) result is written atomically and skipped when present, and the
+table — validation MSE by prefix (whole chunk and the executed part), per-register entropy, steps per minute,
+wall time, the spread of the k = 8 MSE over seeds — goes to ``<out>/results.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import logging
+import statistics
+import time
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import torch
+import tyro
+
+from torchrl_oat import keys, metrics, report
+from torchrl_oat.demos import generate_demos, load_demos
+from torchrl_oat.normalize import ActionNormalizer
+from torchrl_oat.tokenizers.factory import BATCH_SIZE, OAT_REFERENCE, build_tokenizer, train_config, train_tokenizer
+from torchrl_oat.training import TrainConfig
+from torchrl_oat.windows import DemoWindows
+
+TRAIN_FIELDS = {f.name for f in fields(TrainConfig)}
+
+
+@dataclass
+class Args:
+    variants: list[str] = field(default_factory=lambda: ["reference", "default"])
+    """``name:field=value,...`` (or the presets ``reference``, ``default``); the first sets the wall budget."""
+    seeds: list[int] = field(default_factory=lambda: [0, 1])
+    """Seeds: each draws its own demos, split, initialisation and batches."""
+    out: str = "runs/bench/oat_objectives"
+    """Output directory (one JSON per run, the aggregate table)."""
+    tasks: str = "mt4"
+    """MetaWorld task set or comma-separated tasks."""
+    demos_per_task: int = 50
+    """Demos per task."""
+    demos_root: str = "runs/demos"
+    """Where each seed's demos live (``<root>/metaworld-<tasks>-<n>-seed<seed>``, bc_oat's naming: shared)."""
+    num_exec: int = 16
+    """Actions a policy executes per chunk: the 'executed' MSE scores this many leading steps."""
+    quick: bool = False
+    """A tiny smoke run (2 demos per task, a small model, a few steps); its figures are not meaningful."""
+
+
+def parse_variant(spec: str) -> tuple[str, dict, dict]:
+    """``name:field=value,...`` → (name, tokenizer overrides, training overrides)."""
+    name, _, body = spec.partition(":")
+    if name == "reference" and not body:
+        return name, dict(OAT_REFERENCE["model"]), dict(OAT_REFERENCE["train"])
+    model, train = {}, {}
+    for item in filter(None, body.split(",")):
+        key, eq, raw = item.partition("=")
+        if not eq:
+            raise SystemExit(f"variant {spec!r}: {item!r} is not field=value")
+        try:
+            value = ast.literal_eval(raw)
+        except (ValueError, SyntaxError):
+            value = raw  # a bare string such as full+one
+        (train if key in TRAIN_FIELDS else model)[key] = value
+    return name, model, train
+
+
+def run_one(name: str, model: dict, train: dict, windows: DemoWindows, steps: int, args: Args) -> dict:
+    kind = model.pop("kind", "oat")
+    start = time.perf_counter()
+    tok = train_tokenizer(kind, windows, cfg=train_config(kind, **{**train, "steps": steps, "progress": False}),
+                          **model)
+    wall = time.perf_counter() - start
+    x = tok.normalizer.normalize(windows.val[keys.ACTION_CHUNK_KEY])
+    return {"variant": name, "kind": kind, "model": model, "train": train, "steps": steps, "wall_s": wall,
+            "steps_per_min": 60 * steps / wall, "val_mse_by_prefix": metrics.mse_by_prefix(tok, x),
+            "val_mse_executed_by_prefix": metrics.mse_by_prefix(tok, x, steps=args.num_exec),
+            "position_entropy": metrics.position_entropy(tok, x)}
+
+
+def step_costs(specs: list[tuple[str, dict, dict]], windows: DemoWindows, rounds: int = 2) -> dict[str, float]:
+    """Seconds per training step of each variant (fresh copies, 20 timed steps), timed in interleaved rounds
+    so that every variant sees the same machine load; the fastest round counts."""
+    norm = ActionNormalizer.fit(windows.train_actions)
+    x = norm.normalize(windows.train[keys.ACTION_CHUNK_KEY][:BATCH_SIZE])
+    probes = {name: build_tokenizer(model.get("kind", "oat"), norm, windows.horizon,
+                                    **{k: v for k, v in model.items() if k != "kind"}) for name, model, _ in specs}
+    times = {name: [] for name in probes}
+    for _ in range(rounds):
+        for name, probe in probes.items():
+            times[name].append(BATCH_SIZE / metrics.train_throughput(probe, x, bf16=True, batch=BATCH_SIZE, steps=20))
+    return {name: min(t) for name, t in times.items()}
+
+
+def aggregate(runs: list[dict], variants: list[str]) -> list[dict]:
+    """Per variant: the mean over seeds of each figure, and the spread of the k = 8 (full-length) MSE."""
+    rows = []
+    for name in variants:
+        mine = [r for r in runs if r["variant"] == name]
+        if not mine:
+            continue
+        ks = list(mine[0]["val_mse_by_prefix"])
+        full = [r["val_mse_by_prefix"][ks[-1]] for r in mine]
+        rows.append({
+            "variant": name, "seeds": [r["seed"] for r in mine],
+            "mse": {k: statistics.fmean(r["val_mse_by_prefix"][k] for r in mine) for k in ks},
+            "mse_executed": {k: statistics.fmean(r["val_mse_executed_by_prefix"][k] for r in mine) for k in ks},
+            "full_mse_by_seed": full, "full_max_over_min": max(full) / min(full),
+            "steps": statistics.fmean(r["steps"] for r in mine),
+            "steps_per_min": statistics.fmean(r["steps_per_min"] for r in mine),
+            "wall_s": statistics.fmean(r["wall_s"] for r in mine),
+        })
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    ks = list(rows[0]["mse"])
+    head = ["variant", "seeds", *(f"k={k}" for k in ks), f"exec k={ks[-1]}", f"k={ks[-1]} per seed", "max/min",
+            "steps", "steps/min", "wall s"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        lines.append("| " + " | ".join([
+            r["variant"], str(len(r["seeds"])), *(f"{r['mse'][k]:.4f}" for k in ks),
+            f"{r['mse_executed'][ks[-1]]:.4f}", " / ".join(f"{v:.4f}" for v in r["full_mse_by_seed"]),
+            f"{r['full_max_over_min']:.2f}", f"{r['steps']:.0f}", f"{r['steps_per_min']:.0f}", f"{r['wall_s']:.0f}",
+        ]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(args: Args) -> dict:
+    specs = [parse_variant("default:" if v == "default" else v) for v in args.variants]
+    names = [name for name, _, _ in specs]
+    if len(set(names)) != len(names):
+        raise SystemExit(f"variant names must differ: {names}")
+    if args.quick:
+        args.demos_per_task = 2
+        specs = [(n, {**m, "width": 32, "encoder_depth": 1, "decoder_depth": 1}, {**t, "steps": 10, "warmup": 2})
+                 for n, m, t in specs]
+    out = Path(args.out)
+    runs = []
+    for seed in args.seeds:
+        tasks = args.tasks.replace(",", "+")
+        demos_dir = Path(args.demos_root) / f"metaworld-{tasks}-{args.demos_per_task}-seed{seed}"
+        demos = load_demos(demos_dir) if (demos_dir / "meta.json").exists() else generate_demos(
+            "metaworld", args.tasks, episodes=args.demos_per_task, out=demos_dir, seed=seed)
+        windows = DemoWindows(demos, seed=seed)
+        todo = [spec for spec in specs if not (out / f"{spec[0]}-seed{seed}.json").exists()]
+        cost = step_costs(specs, windows) if todo else {}
+        for name, model, train in specs:
+            path = out / f"{name}-seed{seed}.json"
+            if path.exists():
+                runs.append(json.loads(path.read_text()))
+                continue
+            # the wall budget: the first variant's steps at its step cost; the others scale to the same time
+            first_name, first_model, first_train = specs[0]
+            first_steps = train_config(first_model.get("kind", "oat"), **first_train).steps
+            steps = max(1, round(first_steps * cost[first_name] / cost[name]))
+            torch.manual_seed(seed)
+            result = {"seed": seed, "step_seconds_probe": cost[name],
+                      **run_one(name, dict(model), train, windows, steps, args)}
+            report.write_json(path, result)
+            logging.info("%s seed %d: %d steps in %.0f s, MSE by prefix %s", name, seed, steps, result["wall_s"],
+                         {k: round(v, 4) for k, v in result["val_mse_by_prefix"].items()})
+            runs.append(result)
+    rows = aggregate(runs, names)
+    machine = report.machine()
+    summary = {"rows": rows, "runs": runs, "machine": machine}
+    report.write_json(out / "results.json", summary)
+    report.write_text(out / "results.md", f"CPU: {machine['cpu']} (AMX: {machine['amx']})\n\n{table(rows)}")
+    print(table(rows))
+    return summary
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(message)s", force=True)
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    main(tyro.cli(Args))
