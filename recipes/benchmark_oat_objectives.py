@@ -88,9 +88,9 @@ def run_one(name: str, model: dict, train: dict, windows: DemoWindows, steps: in
             "position_entropy": metrics.position_entropy(tok, x)}
 
 
-def step_costs(specs: list[tuple[str, dict, dict]], windows: DemoWindows, rounds: int = 2) -> dict[str, float]:
+def step_costs(specs: list[tuple[str, dict, dict]], windows: DemoWindows, rounds: int = 3) -> dict[str, float]:
     """Seconds per training step of each variant (fresh copies, 20 timed steps), timed in interleaved rounds
-    so that every variant sees the same machine load; the fastest round counts."""
+    so that every variant sees the same machine load; the median round counts."""
     norm = ActionNormalizer.fit(windows.train_actions)
     x = norm.normalize(windows.train[keys.ACTION_CHUNK_KEY][:BATCH_SIZE])
     probes = {name: build_tokenizer(model.get("kind", "oat"), norm, windows.horizon,
@@ -99,7 +99,7 @@ def step_costs(specs: list[tuple[str, dict, dict]], windows: DemoWindows, rounds
     for _ in range(rounds):
         for name, probe in probes.items():
             times[name].append(BATCH_SIZE / metrics.train_throughput(probe, x, bf16=True, batch=BATCH_SIZE, steps=20))
-    return {name: min(t) for name, t in times.items()}
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def aggregate(runs: list[dict], variants: list[str]) -> list[dict]:

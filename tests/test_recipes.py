@@ -141,7 +141,10 @@ def test_bc_oat_quick_continuous_baseline(tmp_path):
 
 
 @pytest.mark.parametrize(("flags", "message"), [(["--tokenizer", "vq"], "--tokenizer must be one of"),
-                                               (["--device", "cuda"], "cpu only")])
+                                               (["--device", "cuda"], "cpu only"),
+                                               (["--objective", "paper"], "--objective must be default or"),
+                                               (["--tokenizer", "oatx", "--objective", "reference"],
+                                                "applies to --tokenizer oat")])
 def test_bc_oat_rejects_bad_flags(tmp_path, flags, message):
     proc = subprocess.run([sys.executable, "recipes/bc_oat.py", *flags, "--out", str(tmp_path)],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
