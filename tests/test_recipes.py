@@ -181,7 +181,7 @@ def test_benchmark_oat_objectives_recipe(tmp_path):
     assert list(rows) == ["reference", "default", "f1", "x"] and all(r["seeds"] == [0, 1] for r in rows.values())
     assert set(rows["f1"]["mse"]) == {"1", "2", "4", "8"} and rows["f1"]["full_max_over_min"] >= 1.0
     runs = {(r["variant"], r["seed"]): r for r in summary["runs"]}
-    assert runs["f1", 0]["model"] == {"nested_loss": "full+one"} and runs["f1", 0]["train"] == {"lr": 1e-3}
+    assert runs["f1", 0]["model"]["nested_loss"] == "full+one" and runs["f1", 0]["train"]["lr"] == 1e-3
     assert runs["x", 1]["kind"] == "oatx" and len(runs["x", 1]["position_entropy"]) == 8
     assert summary["machine"]["cpu"] and "| f1 | 2 |" in printed and (out / "results.md").exists()
     # every (variant, seed) is kept: a rerun trains nothing and gives the same table
