@@ -21,8 +21,8 @@ KINDS = ("oat", "oatx", "quest", "bin", "fast")
 MODEL_DEFAULTS: dict[str, dict[str, Any]] = {
     # the paper's architecture (K=8, FSQ [8,5,5,5], 2 encoder + 4 decoder layers, 4 heads) at width 128 and
     # without dropout: what trains furthest in a few CPU minutes. OAT trains its first third as OAT× (a
-    # curriculum), then with the reference's nested dropout: over two seeds at this budget its k = 8 MSE is
-    # ~18% lower and steadier than with nested dropout from the start (docs/tokenizers.md)
+    # curriculum), then with the reference's nested dropout: over three seeds at this budget its k = 8 MSE is
+    # ~12% lower than with nested dropout from the start, its k = 1 and 2 10-20% higher (docs/tokenizers.md)
     "oat": {"width": 128, "dropout": 0.0, "nested_warmup": 1 / 3},
     "oatx": {"width": 128, "dropout": 0.0},
     "quest": {"width": 128, "dropout": 0.0},
@@ -41,7 +41,8 @@ BATCH_SIZE = 64
 # first step), kept by name so the paper's setting stays reproducible: ``build_tokenizer("oat", ...,
 # **OAT_REFERENCE["model"])``.
 OAT_REFERENCE: dict[str, dict[str, Any]] = {
-    "model": {"nested_mode": "pow2", "nested_power": 0.0, "nested_loss": "one", "nested_warmup": 0},
+    "model": {"nested_mode": "pow2", "nested_power": 0.0, "nested_loss": "one", "nested_encoder_grad": 1.0,
+              "slot_masking": "token", "nested_warmup": 0.0},
     "train": {},
 }
 

@@ -10,7 +10,8 @@ among themselves, cross-attend to them. Nested dropout keeps a prefix of ``k`` s
 one learned mask vector, so early tokens carry the coarse structure and any prefix decodes. Decoding ``k < K``
 ids does the same.
 
-The nested-dropout objective has four knobs (the reference's: ``pow2``, power 0, ``"one"``, no warm-up):
+The nested-dropout objective has six knobs (the reference's: ``pow2``, power 0, ``"one"``, encoder factor 1,
+``"token"``, no warm-up):
 
 - ``nested_mode``: the prefix lengths drawn from, {1, 2, 4, ..., K} (``"pow2"``) or 1..K (``"uniform"``);
 - ``nested_power``: ``P(k) ∝ k ** power`` over them (0: uniform; larger values favour the full length);
