@@ -154,7 +154,7 @@ def main(args: Args) -> dict:
         demos = load_demos(demos_dir) if (demos_dir / "meta.json").exists() else generate_demos(
             "metaworld", args.tasks, episodes=args.demos_per_task, out=demos_dir, seed=seed)
         windows = DemoWindows(demos, seed=seed)
-        todo = [spec for spec in specs if not (out / f"{spec[0]}-seed{seed}.json").exists()]
+        todo = any(not (out / f"{name}-seed{seed}.json").exists() for name, _, _ in specs)
         cost = step_costs(specs, windows) if todo else {}
         for name, model, train in specs:
             path = out / f"{name}-seed{seed}.json"

@@ -56,12 +56,14 @@ def position_entropy(tok: ChunkTokenizer, x: torch.Tensor) -> list[float]:
     """Normalised entropy of the ids at each position ``[K]`` over chunks ``x [N, H, D]`` (fixed-length
     tokenizers): a position whose entropy sits near 0 carries almost nothing (a collapsed register)."""
     ids = _batched(tok.encode_normalized, x)
-    out = []
-    for column in ids.T:
-        p = torch.bincount(column, minlength=tok.vocab_size).double() / column.numel()
-        p = p[p > 0]
-        out.append((-(p * p.log()).sum() / math.log(tok.vocab_size)).item())
-    return out
+    return [entropy_norm(torch.bincount(column, minlength=tok.vocab_size)) for column in ids.T]
+
+
+def entropy_norm(counts: torch.Tensor) -> float:
+    """Entropy of the distribution given by ``counts [V]``, divided by ``log V`` (1: uniform over all ids)."""
+    p = counts.double() / counts.sum()
+    p = p[p > 0]
+    return (-(p * p.log()).sum() / math.log(counts.numel())).item()
 
 
 def raw_mse(tok: ChunkTokenizer, chunk: torch.Tensor) -> float:
@@ -112,13 +114,12 @@ def token_stats(tok: ChunkTokenizer, x: torch.Tensor) -> dict[str, float]:
     real = ids[ids != PAD] if isinstance(tok, FASTTokenizer) else ids.flatten()
     counts = torch.bincount(real, minlength=tok.vocab_size).double()
     p = counts / counts.sum()
-    nz = p[p > 0]
     lengths = (ids != PAD).sum(-1).double() if isinstance(tok, FASTTokenizer) else \
         torch.full((ids.shape[0],), float(tok.num_tokens), dtype=torch.float64)
     return {
         "vocab_usage": (counts > 0).double().mean().item(),
         "max_token_freq": p.max().item(),
-        "entropy_norm": (-(nz * nz.log()).sum() / math.log(tok.vocab_size)).item(),
+        "entropy_norm": entropy_norm(counts),
         "tokens_per_chunk": lengths.mean().item(),
         "tokens_per_chunk_max": lengths.max().item(),
     }
