@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -43,6 +42,8 @@ class Args:
     """A task set (mt4, robomimic) or a comma-separated list of tasks."""
     demos_per_task: int = 50
     """Successful expert demonstrations per task (the paper's setting: 50)."""
+    demo_styles: int = 1
+    """Expert strategies per task: N > 1 trains on multimodal demos (metaworld; see generate_demos.py --styles)."""
     tokenizer: str = "oat"
     """oat, oatx, quest, bin, fast, or none (a continuous chunk-regression policy, same encoder and budget)."""
     objective: str = "default"
@@ -81,7 +82,7 @@ class Args:
 
 
 def main(args: Args) -> dict:
-    start = time.perf_counter()
+    start, machine = time.perf_counter(), report.machine()  # before the latency stage sets 1 thread
     if args.tokenizer not in (*KINDS, "none"):
         raise SystemExit(f"--tokenizer must be one of {', '.join(KINDS)}, none; got {args.tokenizer!r}")
     if args.objective not in ("default", "reference"):
@@ -92,23 +93,32 @@ def main(args: Args) -> dict:
         raise SystemExit(f"--device {args.device!r}: this version trains and evaluates on cpu only")
     if args.quick:
         args.demos_per_task, args.eval_episodes, args.num_envs = 2, 1, 4
-        args.tokenizer_steps, args.policy_steps = 20, 20
+        args.tokenizer_steps = args.tokenizer_steps or 20  # budgets given on the command line are kept
+        args.policy_steps = 20 if args.policy_steps == TRAIN_DEFAULTS["steps"] else args.policy_steps
     tasks_name = args.tasks.replace(",", "+")
     run_name = args.tokenizer + ("-reference" if args.objective == "reference" else "")
-    out = Path(args.out or f"runs/{args.suite}-{tasks_name}-{run_name}-seed{args.seed}"
+    styled = f"-styles{args.demo_styles}" if args.demo_styles > 1 else ""
+    out = Path(args.out or f"runs/{args.suite}-{tasks_name}{styled}-{run_name}-seed{args.seed}"
                            + ("-quick" if args.quick else ""))
-    demos_dir = Path(args.demos_dir or f"runs/demos/{args.suite}-{tasks_name}-{args.demos_per_task}-seed{args.seed}")
+    demos_dir = Path(args.demos_dir or f"runs/demos/{args.suite}-{tasks_name}-{args.demos_per_task}-seed{args.seed}"
+                                       + styled)
     out.mkdir(parents=True, exist_ok=True)
     logger = get_logger(args.logger, logger_name=str(out / "logs"), experiment_name="bc_oat")
     torch.manual_seed(args.seed)
 
     # 1. demos (shared between runs)
     demos = load_demos(demos_dir) if (demos_dir / "meta.json").exists() else generate_demos(
-        args.suite, args.tasks, episodes=args.demos_per_task, out=demos_dir, seed=args.seed)
+        args.suite, args.tasks, episodes=args.demos_per_task, out=demos_dir, seed=args.seed, styles=args.demo_styles)
     meta = demos.meta
+    if meta.get("styles", 1) != args.demo_styles:
+        raise SystemExit(f"{demos_dir} holds demos with {meta.get('styles', 1)} styles, not --demo-styles "
+                         f"{args.demo_styles}: pass another --demos-dir")
     print(f"demos: {meta['num_episodes']} episodes, {meta['num_transitions']} transitions in {demos_dir}")
     windows = DemoWindows(demos, seed=args.seed)
     small = {"width": 32, "depth": 1} if args.quick else {}
+    # training seconds per stage, kept across resumed runs (a skipped stage keeps the time it took)
+    seconds_path = out / "train_seconds.json"
+    seconds = json.loads(seconds_path.read_text()) if seconds_path.exists() else {}
 
     # 2. tokenizer
     tok, tok_summary = None, {"kind": "none", "num_tokens": None}
@@ -123,9 +133,12 @@ def main(args: Args) -> dict:
             model = ({"width": 32, "encoder_depth": 1, "decoder_depth": 1} if args.tokenizer in ("oat", "oatx")
                      else {"width": 32}) if args.quick and args.tokenizer in ("oat", "oatx", "quest") else {}
             model |= reference["model"]
+            tick = time.perf_counter()
             tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
                                   checkpoint=out / "tokenizer.ckpt", resume=args.resume, logger=logger, **model)
             tok.save(tok_path)
+            seconds["tokenizer"] = time.perf_counter() - tick
+            report.write_json(seconds_path, seconds)
         val_x = tok.normalizer.normalize(windows.val[keys.ACTION_CHUNK_KEY])
         mse = metrics.mse_by_prefix(tok, val_x)
         tok_summary = {"kind": tok.kind, "num_tokens": tok.num_tokens, "vocab_size": tok.vocab_size,
@@ -142,9 +155,12 @@ def main(args: Args) -> dict:
     else:
         cfg = TrainConfig(**{**TRAIN_DEFAULTS, "steps": args.policy_steps, "bf16": args.bf16,
                              **({"warmup": 5} if args.quick else {})})
+        tick = time.perf_counter()
         policy = train_policy(windows, tok, cfg=cfg, checkpoint=out / "policy.ckpt", resume=args.resume,
                               logger=logger, **small)
         policy.save(policy_path)
+        seconds["policy"] = time.perf_counter() - tick
+        report.write_json(seconds_path, seconds)
 
     # 4. closed-loop evaluation per prefix length, and latency at batch 1
     prefixes = [k for k in args.prefixes if tok is not None and tok.prefix_decodable and k <= tok.num_tokens] or [None]
@@ -179,12 +195,14 @@ def main(args: Args) -> dict:
         "eval_env_steps": sum(e["env_steps"] for e in evals.values()),
         "tokenizer": tok_summary,
         "wall_s": time.perf_counter() - start,
+        "train_seconds": seconds,
+        "policy_steps": args.policy_steps,
         "config": asdict(args),
         "versions": package_versions(),
-        "threads": {"torch": torch.get_num_threads(), "cpus": os.cpu_count()},
+        "machine": machine,
     }
     report.write_json(out / "results.json", results)
-    (out / "results.md").write_text(report.results_table(results))
+    report.write_text(out / "results.md", report.results_table(results))
     report.plot_success_latency(results, out / "success_latency.png")
     print(report.results_table(results))
     print(f"results -> {out / 'results.json'} ({results['wall_s']:.0f} s)")

@@ -1,6 +1,7 @@
 """Generate scripted-expert demonstrations as a TorchRL replay buffer on disk.
 
     python recipes/generate_demos.py --suite metaworld --tasks mt4 --episodes 50 --out demos/mt4
+    python recipes/generate_demos.py --tasks mt4 --episodes 50 --styles 3 --out demos/mt4-styles3  # multimodal
     python recipes/generate_demos.py --suite robosuite --tasks lift,can,square --episodes 50 --out demos/rs
 
 Prints the expert success per task and the generation throughput (env steps/s). A killed run resumes
@@ -33,13 +34,16 @@ class Args:
     """Episode cap: an episode that has not succeeded by then is dropped (default: 200 MetaWorld, 400 robosuite)."""
     success_hold: int = 5
     """An episode succeeds once success held this many consecutive steps."""
+    styles: int = 1
+    """Strategies per task: N > 1 gives multimodal demos (each episode's expert follows one of N; metaworld)."""
     overwrite: bool = False
     """Replace an existing output directory."""
 
 
 def main(args: Args) -> None:
     demos = generate_demos(args.suite, args.tasks, episodes=args.episodes, out=args.out, seed=args.seed,
-                           max_steps=args.max_steps, success_hold=args.success_hold, overwrite=args.overwrite)
+                           max_steps=args.max_steps, success_hold=args.success_hold, styles=args.styles,
+                           overwrite=args.overwrite)
     meta = demos.meta
     lines = ["| task | expert success | kept | attempts |", "|---|---|---|---|"]
     lines += [f"| {t} | {meta['expert_success'][t]:.3f} | {meta['episodes_kept'][t]} | {meta['attempts'][t]} |"
@@ -47,6 +51,11 @@ def main(args: Args) -> None:
     mean = sum(meta["expert_success"].values()) / len(meta["tasks"])
     lines.append(f"| **mean** | **{mean:.3f}** | {sum(meta['episodes_kept'].values())} | |")
     print("\n".join(lines))
+    if args.styles > 1:
+        by_style = meta["expert_success_by_style"]
+        print("expert success by style: " + "; ".join(
+            f"{t} " + ", ".join(f"{s} {v:.2f}" for s, v in by.items()) for t, by in by_style.items()))
+    print(f"multimodality (first-chunk distance to the nearest start's episode): {meta['chunk_spread']}")
     print(f"{meta['num_transitions']} transitions in {meta['num_episodes']} episodes -> {args.out}; "
           f"{meta['env_steps']} env steps at {meta['env_steps_per_s']:.0f} steps/s")
 

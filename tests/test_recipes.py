@@ -193,3 +193,36 @@ def test_benchmark_oat_objectives_rejects_bad_variants(tmp_path):
     proc = subprocess.run([sys.executable, "recipes/benchmark_oat_objectives.py", "--variants", "a:lr", "--out",
                            str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "is not field=value" in proc.stderr
+
+
+def test_benchmark_bc_quick_end_to_end(tmp_path):
+    """oat, none and none@wall over two seeds: the aggregate has a row per (method, k), every interval holds
+    its mean, the wall-matched baseline got OAT's training seconds in steps, and a rerun trains nothing."""
+    out, docs = tmp_path / "bench", tmp_path / "docs" / "mt4"
+    args = ("recipes/benchmark_bc.py", "--quick", "--tokenizers", "none@wall", "--seeds", "0", "1", "--out", str(out),
+            "--demos-root", str(tmp_path / "demos"), "--docs", str(docs))
+    printed = run(*args)
+    summary = json.loads((docs.with_suffix(".json")).read_text())
+    table = summary["table"]
+    assert list(table) == ["oat", "none", "none@wall"] and summary["machine"]["cpu"]
+    assert set(table["oat"]["by_k"]) == {"1", "2", "4", "8"} and list(table["none"]["by_k"]) == ["chunk"]
+    for entry in table.values():
+        for row in entry["by_k"].values():
+            s = row["success"]
+            assert s["low"] <= s["mean"] <= s["high"] and s["seeds"] == 2 and s["episodes"] == 8
+    assert table["oat"]["by_k"]["8"]["val_mse"]["n"] == 2 and table["none"]["by_k"]["chunk"]["val_mse"] is None
+    for seed in (0, 1):
+        oat = json.loads((out / f"oat-seed{seed}" / "results.json").read_text())
+        plain = json.loads((out / f"none-seed{seed}" / "results.json").read_text())
+        wall = json.loads((out / f"none-wall-seed{seed}" / "results.json").read_text())
+        per_step = plain["train_seconds"]["policy"] / plain["policy_steps"]
+        assert wall["policy_steps"] == max(1, round(sum(oat["train_seconds"].values()) / per_step))
+    assert "| none@wall | chunk |" in printed and docs.with_suffix(".png").exists() and (out / "results.md").exists()
+    again = run(*args)  # finished runs are skipped and counted once
+    assert "bc_oat.py --tokenizer" not in again and json.loads(docs.with_suffix(".json").read_text())["table"] == table
+
+
+def test_benchmark_bc_rejects_unknown_methods(tmp_path):
+    proc = subprocess.run([sys.executable, "recipes/benchmark_bc.py", "--tokenizers", "oat", "vq", "--out",
+                           str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "unknown --tokenizers ['vq']" in proc.stderr

@@ -365,6 +365,30 @@ def test_decoder_shares_the_constant_first_self_attention(training):
     assert torch.allclose(g_fast, g_plain, atol=1e-5)
 
 
+@pytest.mark.parametrize("keys", [8, 40])
+def test_training_attention_equals_sdpa_in_either_score_layout(keys):
+    """Few keys (cross-attention to the slots) take the keys-first score layout, many keys the plain one; both
+    match ``scaled_dot_product_attention`` with the same additive mask, forward and backward."""
+    import torch.nn.functional as F
+
+    from torchrl_oat.tokenizers.layers import SHORT_KEYS, Attention
+
+    assert (keys < SHORT_KEYS) == (keys == 8)  # one case per layout
+    torch.manual_seed(0)
+    att = Attention(32, 4, cross=True)
+    x, ctx = torch.randn(3, 12, 32), torch.randn(3, keys, 32, requires_grad=True)
+    mask = torch.zeros(3, 1, 12, keys).masked_fill(torch.rand(3, 1, 12, keys) < 0.3, float("-inf"))
+    mask[..., 0] = 0.0  # every query keeps a key
+    ours = att(x, context=ctx, mask=mask)
+    q = att.q(x).view(3, 12, 4, 8).transpose(1, 2)
+    k, v = att.kv(ctx).view(3, keys, 2, 4, 8).permute(2, 0, 3, 1, 4)
+    ref = att.out(F.scaled_dot_product_attention(q, k, v, attn_mask=mask).transpose(1, 2).reshape(3, 12, 32))
+    assert torch.allclose(ours, ref, atol=1e-5)
+    (g_ours,) = torch.autograd.grad(ours.square().sum(), ctx)
+    (g_ref,) = torch.autograd.grad(ref.square().sum(), ctx)
+    assert torch.allclose(g_ours, g_ref, atol=1e-4)
+
+
 def test_final_encoder_block_computes_only_the_registers():
     tok = make("oat").train()
     h = torch.randn(3, 40, 32)

@@ -38,6 +38,7 @@ from tqdm.auto import tqdm
 from torchrl_oat import keys
 from torchrl_oat.envs import DEFAULT_MAX_STEPS, episode_seed, make_env, resolve_tasks
 from torchrl_oat.experts import make_expert
+from torchrl_oat.experts.styles import StyledExpert, chunk_spread
 
 FORMAT_VERSION = 1
 PACKAGES = ("torch", "torchrl", "tensordict", "gymnasium", "mujoco", "metaworld", "robosuite", "numpy")
@@ -88,24 +89,36 @@ def _atomic_torch_save(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def _rollout_task(suite, task, task_index, tasks, *, episodes, seed, max_steps, success_hold, progress):
+def episode_style(reset_seed: int, styles: int) -> int:
+    """The strategy an episode's expert follows, drawn from its reset seed (so a resumed run draws the same)."""
+    return int(torch.randint(styles, (), generator=torch.Generator().manual_seed(reset_seed))) if styles > 1 else 0
+
+
+def _rollout_task(suite, task, task_index, tasks, *, episodes, seed, max_steps, success_hold, styles, progress):
     """Roll the expert out until ``episodes`` successes (at most ``2 * episodes + 10`` attempts)."""
     env = make_env(suite, task, seed=seed, tasks=tasks, max_steps=max_steps, success_hold=success_hold)
     expert = make_expert(env)
+    if styles > 1:
+        expert = StyledExpert(expert, styles)
     kept, attempts, steps = [], 0, 0
+    tried, won = [0] * styles, [0] * styles
     max_attempts = 2 * episodes + 10
     bar = tqdm(total=episodes, desc=f"demos {task}", disable=not progress, leave=False)
     while len(kept) < episodes and attempts < max_attempts:
         reset_seed = episode_seed(seed, task_index, attempts)
         attempts += 1
         td = env.reset(TensorDict({keys.RESET_SEED: torch.tensor(reset_seed)}))
-        expert.reset()
+        style = episode_style(reset_seed, styles)
+        expert.reset(style) if styles > 1 else expert.reset()
         traj = env.rollout(max_steps, policy=expert, tensordict=td, auto_reset=False, break_when_any_done=True)
         steps += traj.shape[0]
+        tried[style] += 1
         check_finite(traj, f"{task} demo attempt {attempts - 1} (reset seed {reset_seed})")
         if bool(traj["next", "terminated"][-1]):  # success held for success_hold steps
             traj["step"] = torch.arange(traj.shape[0])
+            traj[keys.STYLE] = torch.full((traj.shape[0],), style)
             kept.append(traj)
+            won[style] += 1
             bar.update(1)
     bar.close()
     env.close()
@@ -114,7 +127,8 @@ def _rollout_task(suite, task, task_index, tasks, *, episodes, seed, max_steps, 
     if len(kept) < episodes:
         warnings.warn(f"{task}: only {len(kept)} of {episodes} episodes succeeded in {attempts} attempts",
                       stacklevel=2)
-    return torch.cat(kept), {"kept": len(kept), "attempts": attempts, "env_steps": steps}
+    by_style = {str(s): won[s] / tried[s] for s in range(styles) if tried[s]}
+    return torch.cat(kept), {"kept": len(kept), "attempts": attempts, "env_steps": steps, "by_style": by_style}
 
 
 def generate_demos(
@@ -126,6 +140,7 @@ def generate_demos(
     seed: int = 0,
     max_steps: int | None = None,
     success_hold: int = 5,
+    styles: int = 1,
     overwrite: bool = False,
     progress: bool = True,
 ) -> Demos:
@@ -141,6 +156,9 @@ def generate_demos(
             ``DEFAULT_MAX_STEPS[suite]`` (200 for MetaWorld, as the OAT authors' generator).
         success_hold: an episode counts as a success once success held this many consecutive steps; it
             ends there.
+        styles: strategies per task (1: the plain expert; ``N > 1``: multimodal demos, each episode's expert
+            follows one of ``N`` strategies drawn from its reset seed, see
+            :class:`~torchrl_oat.experts.styles.StyledExpert`; MetaWorld only).
         overwrite: replace an existing ``out``.
         progress: show progress bars.
 
@@ -152,10 +170,14 @@ def generate_demos(
     max_steps = DEFAULT_MAX_STEPS[suite] if max_steps is None else max_steps
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if styles < 1:
+        raise ValueError(f"styles must be >= 1, got {styles}")
+    if styles > 1 and suite != "metaworld":
+        raise ValueError(f"styles > 1 (multimodal demos) is built for metaworld's experts, not {suite!r}")
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; pass overwrite=True (--overwrite) to replace it")
     config = {"suite": suite, "tasks": task_list, "episodes": episodes, "seed": seed, "max_steps": max_steps,
-              "success_hold": success_hold, "format_version": FORMAT_VERSION}
+              "success_hold": success_hold, "styles": styles, "format_version": FORMAT_VERSION}
     partial = out.with_name(out.name + ".partial")
     if partial.exists():
         try:
@@ -177,7 +199,7 @@ def generate_demos(
         else:
             traj, stats[task] = _rollout_task(suite, task, index, task_list, episodes=episodes, seed=seed,
                                               max_steps=max_steps, success_hold=success_hold,
-                                              progress=progress)
+                                              styles=styles, progress=progress)
             stats[task]["seconds"] = time.perf_counter() - start
             _atomic_torch_save((traj, stats[task]), shard)
         trajs.append(traj)
@@ -194,6 +216,10 @@ def generate_demos(
         "attempts": {t: s["attempts"] for t, s in stats.items()},
         "episode_seeds": {t: data[keys.RESET_SEED][starts & (data[keys.TASK_ID] == i)].tolist()
                           for i, t in enumerate(task_list)},
+        "expert_success_by_style": {t: s["by_style"] for t, s in stats.items()},
+        # multimodality: first-chunk distance to the episode with the nearest initial observation (same task)
+        "chunk_spread": chunk_spread(data[keys.ACTION], data[keys.OBS][starts], starts.nonzero().squeeze(1),
+                                     data[keys.TASK_ID][starts]) if len(task_list) < int(starts.sum()) else None,
         "env_steps": env_steps,
         "num_transitions": data.shape[0],
         "num_episodes": int(starts.sum()),

@@ -22,6 +22,8 @@ EPISODE = "episode"
 """Integer episode id ``[*B]`` in a demo buffer."""
 ACTION = "action"
 """Continuous action ``[*B, D]`` in raw env units."""
+STYLE = "style"
+"""The strategy a demo episode's expert followed ``[*B]`` (int64; 0 = the plain expert)."""
 
 __all__ = [
     "ACTION",
@@ -32,6 +34,7 @@ __all__ = [
     "OBS",
     "OBS_HISTORY",
     "RESET_SEED",
+    "STYLE",
     "SUCCESS",
     "TASK",
     "TASK_ID",

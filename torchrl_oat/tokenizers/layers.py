@@ -4,7 +4,8 @@ Written out rather than taken from ``nn.TransformerEncoderLayer`` for two reason
 the backward pass of ``F.scaled_dot_product_attention`` is very slow under bf16 autocast on this CPU, so
 attention is spelled out (matmul, softmax, matmul) when gradients flow (SDPA serves inference); and
 dropout's per-element random numbers cost 30-40% of a step, so dropout here draws one Bernoulli per
-(sample, token) row (``RowDropout``) — and is 0 by default.
+(sample, token) row (``RowDropout``) — and is 0 by default. Attention to few keys (the decoder's
+cross-attention to ``K`` slots) lays its scores out keys-first (``SHORT_KEYS``), for the same reason.
 """
 
 from __future__ import annotations
@@ -38,6 +39,12 @@ class RowDropout(nn.Module):
             return x
         keep = torch.empty(x.shape[:-1] + (1,), device=x.device).bernoulli_(1.0 - self.p)
         return x * keep.to(x.dtype) / (1.0 - self.p)
+
+
+SHORT_KEYS = 16
+"""Below this many keys, training attention computes its scores as ``[B, h, S, T]`` and softmaxes over dim -2:
+on a 2-core CPU a softmax over 8 keys in the last dim costs ~9× more than the same softmax laid out this way
+(cross-attention to K = 8 slots: 1.54 → 1.16 ms forward + backward in bf16, batch 64)."""
 
 
 class Attention(nn.Module):
@@ -76,10 +83,17 @@ class Attention(nn.Module):
         if not torch.is_grad_enabled():  # inference: SDPA's forward is fast, and one op instead of four
             y = F.scaled_dot_product_attention(q, k, v, attn_mask=None if mask is None else mask.to(q.dtype))
             return self.out(y.transpose(1, 2).reshape(B, T, d))
-        att = (q @ k.transpose(-2, -1)) * (1.0 / math.sqrt(d // h))  # [B, h, T, S]
-        if mask is not None:
-            att = att + mask.to(att.dtype)
-        y = att.softmax(dim=-1) @ v  # [B, h, T, d/h]
+        scale = 1.0 / math.sqrt(d // h)
+        if k.shape[2] < SHORT_KEYS:  # softmax over a short last dim is slow on CPU: keys go to dim -2 instead
+            att = (k @ q.transpose(-2, -1)) * scale  # [B, h, S, T]
+            if mask is not None:
+                att = att + mask.to(att.dtype).transpose(-2, -1)
+            y = att.softmax(dim=-2).transpose(-2, -1) @ v  # [B, h, T, d/h]
+        else:
+            att = (q @ k.transpose(-2, -1)) * scale  # [B, h, T, S]
+            if mask is not None:
+                att = att + mask.to(att.dtype)
+            y = att.softmax(dim=-1) @ v  # [B, h, T, d/h]
         return self.out(y.transpose(1, 2).reshape(B, T, d))
 
 

@@ -1,0 +1,208 @@
+"""The behaviour-cloning benchmark: every tokenizer (and the continuous baseline) over seeds, with intervals.
+
+    python recipes/benchmark_bc.py --tokenizers oat oatx quest bin fast none none@wall --seeds 0 1 2 \\
+        --docs docs/results/metaworld_mt4
+    python recipes/benchmark_bc.py --quick --out /tmp/bench   # a smoke run (its numbers are not meaningful)
+
+Each (tokenizer, seed) is one ``recipes/bc_oat.py`` run in its own process, in ``<out>/<tokenizer>-seed<s>``,
+on demos shared per seed (``<demos-root>/<suite>-<tasks>-<n>-seed<s>``, bc_oat's naming); a finished run
+(its ``results.json``) is skipped and a killed one resumes from its checkpoints. ``none@wall`` is the
+continuous baseline given OAT's training wall time (tokenizer + policy, same seed) instead of the same policy
+steps: its step count is OAT's training seconds over the plain ``none`` run's seconds per step.
+
+The aggregate — success per k with the mean over seeds and a 95% two-level bootstrap interval (seeds, then
+episodes), the seeds' standard deviation, the share of the expert, per-task means, tokenizer MSE by prefix
+(mean and t-interval over seeds), batch-1 latency, training seconds — goes to ``<out>/results.{json,md}`` and
+``<out>/success_by_k.png`` (and to ``--docs`` when given), with the command, the machine and the date.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import shlex
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tyro
+
+from torchrl_oat import report
+from torchrl_oat.stats import counts_from_eval, mean_interval, success_interval
+
+ROOT = Path(__file__).resolve().parents[1]
+WALL = "none@wall"
+METHODS = ("oat", "oatx", "quest", "bin", "fast", "none", WALL)
+
+
+@dataclass
+class Args:
+    tokenizers: list[str] = field(default_factory=lambda: ["oat", "oatx", "quest", "bin", "fast", "none", WALL])
+    """What to run: tokenizer kinds, none (continuous, same policy steps) and none@wall (OAT's wall time)."""
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    """Seeds: each draws its own demos, split, initialisation, batches and evaluation episodes."""
+    suite: str = "metaworld"
+    """metaworld or robosuite."""
+    tasks: str = "mt4"
+    """A task set or a comma-separated list of tasks."""
+    demos_per_task: int = 50
+    """Demos per task."""
+    styles: int = 1
+    """Expert strategies per task (N > 1: multimodal demos, bc_oat --demo-styles)."""
+    demos_root: str = "runs/demos"
+    """Where each seed's demos live (shared with bc_oat runs)."""
+    out: str = "runs/benchmark_bc"
+    """Run directories and the aggregate (default runs/benchmark_bc/<suite>-<tasks>)."""
+    docs: str | None = None
+    """Also write the aggregate as ``<docs>.{md,json}`` and ``<docs>.png`` (e.g. docs/results/metaworld_mt4)."""
+    bc_args: str = ""
+    """Extra flags for every bc_oat run (e.g. "--eval-episodes 20")."""
+    quick: bool = False
+    """Smoke run: bc_oat --quick, seeds 0 and 1 unless given; its numbers are not meaningful."""
+
+
+def run_dir(args: Args, method: str, seed: int) -> Path:
+    return Path(args.out) / f"{method.replace('@', '-')}-seed{seed}"
+
+
+def styled(args: Args) -> str:
+    return f"-styles{args.styles}" if args.styles > 1 else ""
+
+
+def demos_dir(args: Args, seed: int) -> Path:
+    return Path(args.demos_root) / (f"{args.suite}-{args.tasks.replace(',', '+')}-{args.demos_per_task}-seed{seed}"
+                                    + styled(args))
+
+
+def wall_matched_steps(args: Args, seed: int) -> int:
+    """Policy steps that give the continuous baseline OAT's training seconds (same seed, finished runs)."""
+    oat, plain = (json.loads((run_dir(args, m, seed) / "results.json").read_text()) for m in ("oat", "none"))
+    budget = sum(oat["train_seconds"].values())
+    per_step = plain["train_seconds"]["policy"] / plain["policy_steps"]
+    return max(1, round(budget / per_step))
+
+
+def run_one(args: Args, method: str, seed: int) -> dict:
+    """One bc_oat run (skipped when finished); returns its results."""
+    out = run_dir(args, method, seed)
+    if (out / "results.json").exists():
+        print(f"== {method} seed {seed}: done ({out / 'results.json'})", flush=True)
+        return json.loads((out / "results.json").read_text())
+    flags = ["--tokenizer", "none" if method == WALL else method, "--seed", str(seed), "--out", str(out),
+             "--demos-dir", str(demos_dir(args, seed)), "--suite", args.suite, "--tasks", args.tasks,
+             "--demos-per-task", str(args.demos_per_task), "--demo-styles", str(args.styles), "--resume",
+             *shlex.split(args.bc_args)]
+    if args.quick:
+        flags.append("--quick")
+    if method == WALL:
+        flags += ["--policy-steps", str(wall_matched_steps(args, seed))]
+    print(f"== {method} seed {seed}: bc_oat.py {' '.join(flags)}", flush=True)
+    subprocess.run([sys.executable, str(ROOT / "recipes" / "bc_oat.py"), *flags], check=True)
+    return json.loads((out / "results.json").read_text())
+
+
+def ordered(methods: list[str]) -> list[str]:
+    """Run order (a none@wall run needs its seed's oat and none runs first, which then join the table)."""
+    extra = [m for m in ("oat", "none") if WALL in methods and m not in methods]
+    return sorted(set(methods) | set(extra), key=METHODS.index)
+
+
+def aggregate(runs: dict[str, list[dict]]) -> dict:
+    """Per method and k: success interval (seeds × episodes), per-task means, MSE, latency, training time."""
+    table = {}
+    for method, results in runs.items():
+        rows = {}
+        for k in results[0]["success_by_prefix"]:
+            counts = [counts_from_eval(r["success_by_prefix_by_task"][k], r["episodes_by_prefix"][k]) for r in results]
+            tasks = list(counts[0])
+            mse = [r["tokenizer"]["val_mse_by_prefix"][k] for r in results
+                   if r["tokenizer"].get("val_mse_by_prefix", {}).get(k) is not None]
+            rows[k] = {"success": success_interval(counts),
+                       "success_by_task": {t: sum(c[t][0] / c[t][1] for c in counts) / len(counts) for t in tasks},
+                       "val_mse": mean_interval(mse) if mse else None,
+                       "latency_ms": mean_interval([r["latency_ms_by_prefix"][k] for r in results])["mean"]}
+        expert = [sum(r["expert_success"].values()) / len(r["expert_success"]) for r in results]
+        table[method] = {"by_k": rows, "expert_success": sum(expert) / len(expert),
+                         "train_seconds": mean_interval([sum(r["train_seconds"].values()) for r in results]),
+                         "policy_steps": [r["policy_steps"] for r in results],
+                         "seeds": [r["config"]["seed"] for r in results]}
+    return table
+
+
+def markdown(table: dict, header: str) -> str:
+    lines = [header, "", "| method | k | success (mean [95% interval]) | seed s.d. | of expert | per task "
+             "| tokenizer MSE | latency ms | train s | seeds × episodes |", "|---" * 10 + "|"]
+    for method, entry in table.items():
+        for k, row in entry["by_k"].items():
+            s, mse = row["success"], row["val_mse"]
+            tasks = ", ".join(f"{t.removesuffix('-v3')} {v:.2f}" for t, v in row["success_by_task"].items())
+            lines.append(
+                f"| {method} | {k} | {s['mean']:.3f} [{s['low']:.3f}, {s['high']:.3f}] | {s['seed_std']:.3f} | "
+                f"{s['mean'] / entry['expert_success']:.2f} | {tasks} | "
+                + (f"{mse['mean']:.4f} ± {mse['high'] - mse['mean']:.4f}" if mse else "–")
+                + f" | {row['latency_ms']:.2f} | {entry['train_seconds']['mean']:.0f} | "
+                f"{s['seeds']} × {s['episodes'] // s['seeds']} |")
+    expert = sum(e["expert_success"] for e in table.values()) / len(table)
+    return "\n".join(lines) + f"\n\nExpert (scripted, demo generation): {expert:.3f} mean success over tasks.\n"
+
+
+def plot(table: dict, path: Path) -> None:
+    """Success against k with 95% intervals per tokenizer; the continuous baselines and the expert as lines."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    ks = sorted({int(k) for e in table.values() for k in e["by_k"] if k.isdigit()})
+    for i, (method, entry) in enumerate(table.items()):
+        rows = entry["by_k"]
+        s = [rows[k]["success"] for k in rows]
+        if method in ("none", WALL):  # one chunk regressor: a band across the plot
+            ax.axhline(s[0]["mean"], color=f"C{i}", linestyle=":", label=f"continuous ({method})")
+            ax.axhspan(s[0]["low"], s[0]["high"], color=f"C{i}", alpha=0.1)
+            continue
+        x = [int(k) for k in rows]
+        ax.errorbar(x, [v["mean"] for v in s], yerr=[[v["mean"] - v["low"] for v in s], [v["high"] - v["mean"]
+                    for v in s]], fmt="o-" if len(x) > 1 else "s", capsize=3, color=f"C{i}", label=method)
+    ax.axhline(sum(e["expert_success"] for e in table.values()) / len(table), color="gray", linestyle="--",
+               label="expert")
+    ax.set(xlabel="tokens k", ylabel="success rate", ylim=(0, 1.05), xscale="log", xticks=ks or [1])
+    ax.set_xticklabels([str(k) for k in ks] or ["1"])
+    ax.legend(fontsize=7, ncol=2)
+    report.save_figure(fig, path)
+
+
+def main(args: Args) -> dict:
+    bad = [m for m in args.tokenizers if m not in METHODS]
+    if bad:
+        raise SystemExit(f"unknown --tokenizers {bad}; valid: {', '.join(METHODS)}")
+    if args.quick:
+        args.demos_per_task = 2  # what bc_oat --quick generates, so the shared demo directories say so
+    if args.out == "runs/benchmark_bc":
+        args.out = (f"runs/benchmark_bc/{args.suite}-{args.tasks.replace(',', '+')}{styled(args)}"
+                    + ("-quick" if args.quick else ""))
+    runs = {m: [] for m in ordered(args.tokenizers)}
+    for seed in args.seeds:  # seed-major: every method of a seed shares its demos, and a partial run is balanced
+        for method in runs:
+            runs[method].append(run_one(args, method, seed))
+    table = aggregate(runs)
+    machine = report.machine()
+    command = "python recipes/benchmark_bc.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    kind = f"multimodal demos ({args.styles} expert styles)" if args.styles > 1 else "scripted-expert demos"
+    header = (f"Behaviour cloning on {args.suite} {args.tasks}, {args.demos_per_task} {kind} per task, seeds "
+              f"{', '.join(map(str, args.seeds))}; `{command}`; {machine['cpu']} (AMX: {machine['amx']}, "
+              f"{machine['cpus']} cores), {datetime.date.today().isoformat()}. Intervals: 95%, bootstrap over "
+              "seeds and episodes (success) or Student-t over seeds (MSE).")
+    result = {"table": table, "command": command, "machine": machine, "date": datetime.date.today().isoformat(),
+              "seeds": args.seeds, "styles": args.styles, "quick": args.quick}
+    text = markdown(table, header)
+    targets = [Path(args.out) / "results"] + ([Path(args.docs)] if args.docs else [])
+    for base in targets:
+        report.write_json(base.with_suffix(".json"), result)
+        report.write_text(base.with_suffix(".md"), text)
+        plot(table, base.with_suffix(".png"))
+    print(text)
+    return result
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

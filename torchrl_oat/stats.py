@@ -1,0 +1,90 @@
+"""Means with 95% intervals over seeds (and episodes): what a claim that one method beats another needs.
+
+A closed-loop success figure stands on ``S`` seeds (each with its own demos, training and evaluation episodes)
+and, within each seed, ``n`` episodes per task. :func:`success_interval` is a two-level bootstrap: resample
+the seeds with replacement, then, inside each drawn seed, each task's episodes (a binomial draw at that seed's
+task success rate, which is exactly what resampling its 0/1 outcomes with replacement gives); the statistic
+is the mean over seeds of the mean over tasks. It is written here because ``scipy.stats.bootstrap``
+resamples one level only. :func:`mean_interval` is the Student-t interval of a per-seed figure (a tokenizer's
+MSE, a wall time), where there is no inner level.
+
+Examples:
+    >>> runs = [{"a": (40, 50), "b": (10, 50)}, {"a": (35, 50), "b": (15, 50)}, {"a": (45, 50), "b": (5, 50)}]
+    >>> s = success_interval(runs)
+    >>> round(s["mean"], 3), s["seeds"], s["episodes"]
+    (0.5, 3, 300)
+    >>> s["low"] < s["mean"] < s["high"]
+    True
+    >>> m = mean_interval([0.010, 0.012, 0.011])
+    >>> round(m["mean"], 4), round(m["high"] - m["mean"], 4)
+    (0.011, 0.0025)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from scipy import stats as scipy_stats
+
+Counts = Mapping[str, tuple[int, int]]
+"""One seed's outcomes: ``{task: (successes, episodes)}``."""
+
+
+def counts_from_eval(success_by_task: Mapping[str, float], episodes: int) -> dict[str, tuple[int, int]]:
+    """An evaluation's ``success_by_task`` and total ``episodes`` (split evenly over tasks) → :data:`Counts`."""
+    per_task, rest = divmod(episodes, len(success_by_task))
+    if rest:
+        raise ValueError(f"{episodes} episodes do not split evenly over {len(success_by_task)} tasks")
+    return {task: (round(rate * per_task), per_task) for task, rate in success_by_task.items()}
+
+
+def success_interval(runs: Sequence[Counts], level: float = 0.95, samples: int = 10_000, seed: int = 0) -> dict:
+    """Mean success over seeds and tasks with a two-level bootstrap interval.
+
+    Args:
+        runs: one :data:`Counts` per seed, all over the same tasks.
+        level: the interval's coverage.
+        samples: bootstrap resamples.
+        seed: the bootstrap's random seed (the interval is reproducible).
+
+    Returns:
+        ``{"mean", "low", "high", "seed_std", "seeds", "episodes"}``; ``seed_std`` is the sample standard
+        deviation of the per-seed means (0 for one seed).
+    """
+    if not runs:
+        raise ValueError("success_interval needs at least one run")
+    tasks = sorted(runs[0])
+    if any(sorted(run) != tasks for run in runs):
+        raise ValueError(f"every run must cover the same tasks {tasks}, got {[sorted(r) for r in runs]}")
+    wins = np.array([[run[t][0] for t in tasks] for run in runs], dtype=np.int64)  # [S, T]
+    episodes = np.array([[run[t][1] for t in tasks] for run in runs], dtype=np.int64)
+    if (episodes < 1).any() or (wins < 0).any() or (wins > episodes).any():
+        raise ValueError("each task needs 0 <= successes <= episodes and at least one episode")
+    rates = wins / episodes  # [S, T]
+    per_seed = rates.mean(1)  # [S]
+    rng = np.random.default_rng(seed)
+    S = len(runs)
+    drawn = rng.integers(0, S, size=(samples, S))  # [N, S] seeds drawn with replacement
+    resampled = rng.binomial(episodes[drawn], rates[drawn]) / episodes[drawn]  # [N, S, T]
+    boot = resampled.mean(axis=(1, 2))  # [N]
+    tail = (1.0 - level) / 2.0
+    low, high = np.quantile(boot, [tail, 1.0 - tail])
+    return {"mean": float(per_seed.mean()), "low": float(low), "high": float(high),
+            "seed_std": float(per_seed.std(ddof=1)) if S > 1 else 0.0, "seeds": S, "episodes": int(episodes.sum())}
+
+
+def mean_interval(values: Sequence[float], level: float = 0.95) -> dict:
+    """Mean of per-seed ``values`` with the Student-t interval (``low == high == mean`` for one value)."""
+    x = np.asarray(values, dtype=np.float64)
+    if x.size == 0:
+        raise ValueError("mean_interval needs at least one value")
+    mean = float(x.mean())
+    half = 0.0
+    if x.size > 1:
+        half = float(scipy_stats.t.ppf(0.5 + level / 2.0, x.size - 1) * x.std(ddof=1) / np.sqrt(x.size))
+    return {"mean": mean, "low": mean - half, "high": mean + half, "std": float(x.std(ddof=1)) if x.size > 1 else 0.0,
+            "n": int(x.size)}
+
+
+__all__ = ["Counts", "counts_from_eval", "mean_interval", "success_interval"]
