@@ -26,10 +26,12 @@ from torchrl_oat import keys, metrics, report
 from torchrl_oat.bc import TRAIN_DEFAULTS, train_policy
 from torchrl_oat.chunk_policy import ChunkPolicy
 from torchrl_oat.demos import generate_demos, load_demos, package_versions
+from torchrl_oat.device import module_device, resolve_device
 from torchrl_oat.evaluation import evaluate_policy, latency_by_prefix
 from torchrl_oat.policy import TokenPolicy
+from torchrl_oat.tokenizer_training import train_config, train_tokenizer
 from torchrl_oat.tokenizers import load_tokenizer
-from torchrl_oat.tokenizers.factory import KINDS, OAT_REFERENCE, train_config, train_tokenizer
+from torchrl_oat.tokenizers.factory import KINDS, OAT_REFERENCE
 from torchrl_oat.training import TrainConfig
 from torchrl_oat.windows import DemoWindows
 
@@ -66,7 +68,7 @@ class Args:
     seed: int = 0
     """Seeds the demos, training and the evaluation episodes."""
     device: str = "cpu"
-    """Torch device (this project trains and evaluates on CPU)."""
+    """Where the tokenizer and the policy train and decide: cpu or cuda[:N] (the simulators step on the CPU)."""
     bf16: bool = True
     """bf16 autocast for training (faster on this CPU)."""
     logger: str = "csv"
@@ -89,8 +91,10 @@ def main(args: Args) -> dict:
         raise SystemExit(f"--objective must be default or reference, got {args.objective!r}")
     if args.objective == "reference" and args.tokenizer != "oat":
         raise SystemExit(f"--objective reference applies to --tokenizer oat, not {args.tokenizer!r}")
-    if args.device != "cpu":
-        raise SystemExit(f"--device {args.device!r}: this version trains and evaluates on cpu only")
+    try:
+        device = resolve_device(args.device)
+    except ValueError as err:
+        raise SystemExit(f"--device: {err}") from None
     if args.quick:
         args.demos_per_task, args.eval_episodes, args.num_envs = 2, 1, 4
         args.tokenizer_steps = args.tokenizer_steps or 20  # budgets given on the command line are kept
@@ -126,6 +130,7 @@ def main(args: Args) -> dict:
         tok_path = out / "tokenizer.pt"
         if tok_path.exists():
             tok = load_tokenizer(tok_path)
+            tok = tok.to(device) if tok.learned else tok
         else:
             reference = OAT_REFERENCE if args.objective == "reference" else {"model": {}, "train": {}}
             overrides = {"bf16": args.bf16, **reference["train"]} | (
@@ -135,11 +140,12 @@ def main(args: Args) -> dict:
             model |= reference["model"]
             tick = time.perf_counter()
             tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
-                                  checkpoint=out / "tokenizer.ckpt", resume=args.resume, logger=logger, **model)
+                                  checkpoint=out / "tokenizer.ckpt", resume=args.resume, logger=logger,
+                                  device=device, **model)
             tok.save(tok_path)
             seconds["tokenizer"] = time.perf_counter() - tick
             report.write_json(seconds_path, seconds)
-        val_x = tok.normalizer.normalize(windows.val[keys.ACTION_CHUNK_KEY])
+        val_x = tok.normalizer.normalize(windows.val[keys.ACTION_CHUNK_KEY].to(module_device(tok)))
         mse = metrics.mse_by_prefix(tok, val_x)
         tok_summary = {"kind": tok.kind, "num_tokens": tok.num_tokens, "vocab_size": tok.vocab_size,
                        "tokens_per_chunk": metrics.token_stats(tok, val_x)["tokens_per_chunk"],
@@ -151,13 +157,13 @@ def main(args: Args) -> dict:
     policy_cls = ChunkPolicy if tok is None else TokenPolicy
     policy_path = out / "policy.pt"
     if policy_path.exists():
-        policy = policy_cls.load(policy_path)
+        policy = policy_cls.load(policy_path).to(device)
     else:
         cfg = TrainConfig(**{**TRAIN_DEFAULTS, "steps": args.policy_steps, "bf16": args.bf16,
                              **({"warmup": 5} if args.quick else {})})
         tick = time.perf_counter()
         policy = train_policy(windows, tok, cfg=cfg, checkpoint=out / "policy.ckpt", resume=args.resume,
-                              logger=logger, **small)
+                              logger=logger, device=device, **small)
         policy.save(policy_path)
         seconds["policy"] = time.perf_counter() - tick
         report.write_json(seconds_path, seconds)

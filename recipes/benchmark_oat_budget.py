@@ -23,7 +23,7 @@ import tyro  # noqa: E402
 
 from torchrl_oat import keys, metrics, report  # noqa: E402
 from torchrl_oat.demos import load_demos  # noqa: E402
-from torchrl_oat.tokenizers.factory import TRAIN_DEFAULTS, train_config, train_tokenizer  # noqa: E402
+from torchrl_oat.tokenizer_training import TRAIN_DEFAULTS, train_config, train_tokenizer  # noqa: E402
 from torchrl_oat.windows import DemoWindows  # noqa: E402
 
 

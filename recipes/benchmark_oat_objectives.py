@@ -30,7 +30,8 @@ import tyro
 from torchrl_oat import keys, metrics, report
 from torchrl_oat.demos import generate_demos, load_demos
 from torchrl_oat.normalize import ActionNormalizer
-from torchrl_oat.tokenizers.factory import BATCH_SIZE, OAT_REFERENCE, build_tokenizer, train_config, train_tokenizer
+from torchrl_oat.tokenizer_training import BATCH_SIZE, train_config, train_tokenizer
+from torchrl_oat.tokenizers.factory import OAT_REFERENCE, build_tokenizer
 from torchrl_oat.training import TrainConfig
 from torchrl_oat.windows import DemoWindows
 

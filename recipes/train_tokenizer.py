@@ -18,7 +18,8 @@ import tyro
 from torchrl.record.loggers import CSVLogger
 
 from torchrl_oat.demos import load_demos
-from torchrl_oat.tokenizers.factory import KINDS, train_config, train_tokenizer
+from torchrl_oat.tokenizer_training import train_config, train_tokenizer
+from torchrl_oat.tokenizers.factory import KINDS
 from torchrl_oat.windows import DemoWindows
 
 

@@ -9,7 +9,7 @@ in the package's one fit loop; it returns the EMA weights.
 Examples:
     >>> import tempfile, pathlib
     >>> from torchrl_oat.demos import generate_demos
-    >>> from torchrl_oat.tokenizers.factory import train_tokenizer
+    >>> from torchrl_oat.tokenizer_training import train_tokenizer
     >>> from torchrl_oat.training import TrainConfig
     >>> from torchrl_oat.windows import DemoWindows
     >>> demos = generate_demos("metaworld", "coffee-pull", episodes=2, progress=False,
@@ -32,6 +32,7 @@ from torchrl.objectives import BCLoss
 
 from torchrl_oat import keys
 from torchrl_oat.chunk_policy import NORMALIZED_CHUNK_KEY, ChunkPolicy
+from torchrl_oat.device import module_device, resolve_device
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.objectives import TokenBCLoss
 from torchrl_oat.policy import TokenPolicy
@@ -74,8 +75,8 @@ def bc_data(windows: DemoWindows, tokenizer: ChunkTokenizer | None, split: str =
         normalizer = normalizer or ActionNormalizer.fit(windows.train_actions)
         data.set(NORMALIZED_CHUNK_KEY, normalizer.normalize(data.get(keys.ACTION_CHUNK_KEY)))
         return data
-    tokenize = OATTokenize(tokenizer)
-    return torch.cat([tokenize(part) for part in data.split(ENCODE_BATCH)])
+    tokenize, device = OATTokenize(tokenizer), module_device(tokenizer)
+    return torch.cat([tokenize(part.to(device)).cpu() for part in data.split(ENCODE_BATCH)])
 
 
 def bc_loss(policy: TokenPolicy | ChunkPolicy):
@@ -96,6 +97,7 @@ def train_policy(
     checkpoint: str | os.PathLike | None = None,
     resume: bool = False,
     logger=None,
+    device: str | torch.device = "cpu",
     **policy_overrides,
 ) -> TokenPolicy | ChunkPolicy:
     """Build and behaviour-clone a policy on ``windows``' train split; returns its EMA weights, in eval mode.
@@ -106,9 +108,10 @@ def train_policy(
         cfg: training hyper-parameters (default ``TrainConfig(**TRAIN_DEFAULTS)``).
         batch_size: windows per step.
         checkpoint, resume, logger: see :func:`torchrl_oat.training.fit`.
+        device: where the policy trains (the demo buffers stay on the CPU; batches move there).
         **policy_overrides: :class:`TokenPolicy` arguments (``width``, ``depth``, ``top_k``...).
     """
-    policy = build_policy(windows, tokenizer, **policy_overrides)
+    policy = build_policy(windows, tokenizer, **policy_overrides).to(resolve_device(device))
     normalizer = getattr(policy, "action_normalizer", None)  # the continuous policy's own statistics
     buffer = sample_buffer(bc_data(windows, tokenizer, normalizer=normalizer), batch_size=batch_size)
     val = bc_data(windows, tokenizer, "val", normalizer=normalizer)[:2048] if windows.val.shape[0] else None

@@ -26,6 +26,7 @@ Examples:
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Sequence
 from functools import partial
@@ -37,6 +38,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from torchrl_oat import keys
+from torchrl_oat.device import OnDevice, module_device, synchronize
 from torchrl_oat.envs import DEFAULT_MAX_STEPS, episode_seed, make_env, resolve_tasks
 from torchrl_oat.tokenizers.base import ChunkTokenizer
 from torchrl_oat.transforms import ExecuteChunk, OATDetokenize
@@ -80,7 +82,8 @@ def evaluate_policy(
     """Success rate of ``policy`` over ``episodes_per_task`` fixed episodes of each task.
 
     Args:
-        policy: a ``TokenPolicy`` (uses ``num_tokens``) or a ``ChunkPolicy`` (``tokenizer=None``).
+        policy: a ``TokenPolicy`` (uses ``num_tokens``) or a ``ChunkPolicy`` (``tokenizer=None``), on any
+            device (the envs and the tokenizer's decoding run on the CPU).
         suite, tasks: the simulator and the task set (the policy's task one-hot ranges over it).
         tokenizer: decodes the policy's ids in the env (``None``: the policy writes raw chunks).
         episodes_per_task: episodes per task (the same seeds for every call with the same ``seed``).
@@ -101,6 +104,8 @@ def evaluate_policy(
     """
     task_list = resolve_tasks(suite, tasks)
     task_set = task_list if task_set is None else resolve_tasks(suite, task_set)
+    if tokenizer is not None and module_device(tokenizer).type != "cpu":
+        tokenizer = copy.deepcopy(tokenizer).cpu()  # decodes inside the envs' transforms
     if not set(task_list) <= set(task_set):
         raise ValueError(f"tasks {task_list} are not all in the policy's task set {task_set}")
     per_wave = max(1, -(-num_envs // len(task_list)))  # envs per task in a wave
@@ -115,6 +120,8 @@ def evaluate_policy(
     max_decisions = -(-(max_steps or DEFAULT_MAX_STEPS[suite]) // num_exec)
     if hasattr(policy, "default_num_tokens"):
         policy.default_num_tokens = num_tokens or policy.num_tokens
+    if module_device(policy).type != "cpu":
+        policy = OnDevice(policy)  # observations go to the policy's device, its outputs come back
     wins = {task: [] for task in task_list}
     env_steps = decisions = failures = 0
     start = time.perf_counter()
@@ -155,7 +162,7 @@ def evaluate_policy(
 def decision_latency(policy, tokenizer: ChunkTokenizer | None, observation: TensorDict, *,
                      num_tokens: int | None = None, repeats: int = 50, warmup: int = 5) -> float:
     """Median wall time (ms) of one decision at the batch of ``observation``: sample ``k`` ids and decode the
-    chunk (for a ``ChunkPolicy``: one forward pass).
+    chunk (for a ``ChunkPolicy``: one forward pass), on the policy's device (the ids move to the tokenizer's).
 
     Examples:
         >>> import torch
@@ -169,6 +176,8 @@ def decision_latency(policy, tokenizer: ChunkTokenizer | None, observation: Tens
         True
     """
     times = []
+    device = module_device(policy)
+    observation = observation.to(device)
     with set_exploration_type(ExplorationType.RANDOM), torch.inference_mode():
         for i in range(warmup + repeats):
             td = observation.clone()
@@ -176,7 +185,9 @@ def decision_latency(policy, tokenizer: ChunkTokenizer | None, observation: Tens
             if tokenizer is None:
                 policy(td)
             else:
-                tokenizer.decode(policy(td, num_tokens)[keys.ACTION_TOKENS_KEY])
+                ids = policy(td, num_tokens)[keys.ACTION_TOKENS_KEY]
+                tokenizer.decode(ids.to(module_device(tokenizer)))
+            synchronize(device)
             if i >= warmup:
                 times.append(time.perf_counter() - tick)
     return 1000.0 * float(torch.tensor(times).median())

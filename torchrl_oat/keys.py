@@ -20,6 +20,8 @@ SUCCESS = "success"
 """Task success at this step ``[*B, 1]`` (bool)."""
 EPISODE = "episode"
 """Integer episode id ``[*B]`` in a demo buffer."""
+PAD = -1
+"""Padding id after a variable-length token sequence's end (a suffix only; FAST's ``encode`` writes it)."""
 ACTION = "action"
 """Continuous action ``[*B, D]`` in raw env units."""
 STYLE = "style"
@@ -33,6 +35,7 @@ __all__ = [
     "EPISODE",
     "OBS",
     "OBS_HISTORY",
+    "PAD",
     "RESET_SEED",
     "STYLE",
     "SUCCESS",

@@ -22,8 +22,9 @@ from collections.abc import Sequence
 
 import torch
 
+from torchrl_oat.device import autocast, module_device, synchronize
+from torchrl_oat.keys import PAD
 from torchrl_oat.tokenizers.base import ChunkTokenizer
-from torchrl_oat.tokenizers.fast import PAD, FASTTokenizer
 
 PREFIXES = (1, 2, 4, 8)
 
@@ -82,7 +83,7 @@ def vrr(tok: ChunkTokenizer, x: torch.Tensor, pad: torch.Tensor | None = None, s
 def random_sequences(tok: ChunkTokenizer, samples: int, seed: int = 0) -> list[torch.Tensor]:
     """``samples`` random id sequences, their lengths spread over every decodable length."""
     g = torch.Generator().manual_seed(seed)
-    lengths = range(1, tok.num_tokens + 1) if tok.prefix_decodable or isinstance(tok, FASTTokenizer) \
+    lengths = range(1, tok.num_tokens + 1) if tok.prefix_decodable or tok.variable_length \
         else [tok.num_tokens]
     lengths = list(lengths)
     out = []
@@ -102,7 +103,7 @@ def decodable_rate(tok: ChunkTokenizer, samples: int = 10_000, seed: int = 0) ->
         ids = torch.stack(seqs)
         chunk = tok.decode_normalized(ids)
         good = torch.isfinite(chunk).flatten(1).all(-1)
-        if isinstance(tok, FASTTokenizer):
+        if tok.variable_length:  # such a tokenizer reports the sequences it could not decode
             good &= ~tok.last_failed
         ok += int(good.sum())
     return ok / samples
@@ -111,10 +112,10 @@ def decodable_rate(tok: ChunkTokenizer, samples: int = 10_000, seed: int = 0) ->
 def token_stats(tok: ChunkTokenizer, x: torch.Tensor) -> dict[str, float]:
     """Vocabulary usage, the most frequent token's share, normalised entropy and tokens per chunk."""
     ids = _batched(tok.encode_normalized, x)
-    real = ids[ids != PAD] if isinstance(tok, FASTTokenizer) else ids.flatten()
+    real = ids[ids != PAD] if tok.variable_length else ids.flatten()
     counts = torch.bincount(real, minlength=tok.vocab_size).double()
     p = counts / counts.sum()
-    lengths = (ids != PAD).sum(-1).double() if isinstance(tok, FASTTokenizer) else \
+    lengths = (ids != PAD).sum(-1).double() if tok.variable_length else \
         torch.full((ids.shape[0],), float(tok.num_tokens), dtype=torch.float64)
     return {
         "vocab_usage": (counts > 0).double().mean().item(),
@@ -146,17 +147,20 @@ def train_throughput(tok: ChunkTokenizer, x: torch.Tensor, *, bf16: bool, batch:
 
     model = copy.deepcopy(tok).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    xb = x[:batch]
+    device = module_device(model)
+    xb = x[:batch].to(device)
 
     def step():
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        with autocast(device, enabled=bf16):
             loss, _ = model.loss(xb)
         opt.zero_grad()
         loss.backward()
         opt.step()
 
     step()
+    synchronize(device)
     start = time.perf_counter()
     for _ in range(steps):
         step()
+    synchronize(device)
     return steps * xb.shape[0] / (time.perf_counter() - start)

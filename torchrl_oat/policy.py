@@ -43,8 +43,8 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from torchrl_oat import keys
 from torchrl_oat.checkpoint import load_module, save_module
+from torchrl_oat.keys import PAD
 from torchrl_oat.normalize import ActionNormalizer
-from torchrl_oat.tokenizers.fast import PAD  # written after a variable-length sequence's end
 from torchrl_oat.tokenizers.layers import RowDropout
 
 TOKEN_LOG_PROB_KEY = ("vla_action", "token_log_prob")
@@ -297,9 +297,10 @@ class TokenPolicy(TensorDictModuleBase):
             greedy = exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE)
         mk, mv = self._memory(td)
         B, d, h = mk.shape[1], self.pos.shape[-1], self.blocks[0].heads
-        ids = torch.full((B, k), PAD, dtype=torch.long)
-        logps = torch.zeros(B, k)
-        ended = torch.zeros(B, dtype=torch.bool)
+        device = mk.device
+        ids = torch.full((B, k), PAD, dtype=torch.long, device=device)
+        logps = torch.zeros(B, k, device=device)
+        ended = torch.zeros(B, dtype=torch.bool, device=device)
         x = self.embed.weight[self.bos].expand(B, 1, d) + self.pos[:1]  # [B, 1, d]
         cache = x.new_empty(len(self.blocks), 2, B, h, k, d // h) if use_cache else None
         for i in range(k):
@@ -307,7 +308,7 @@ class TokenPolicy(TensorDictModuleBase):
                 for j, block in enumerate(self.blocks):
                     x = block.step(x, mk[j], mv[j], cache[j], i)
             else:
-                prefix = torch.cat([torch.full((B, 1), self.bos), ids[:, :i].clamp_min(0)], dim=1)
+                prefix = torch.cat([torch.full((B, 1), self.bos, device=device), ids[:, :i].clamp_min(0)], dim=1)
                 x = self.embed(prefix) + self.pos[: i + 1]  # [B, i + 1, d]
                 for j, block in enumerate(self.blocks):
                     x = block(x, mk[j], mv[j], self.causal[: i + 1, : i + 1])

@@ -41,6 +41,7 @@ from torchrl.objectives import LossModule
 from tqdm.auto import tqdm
 
 from torchrl_oat.checkpoint import write_atomic
+from torchrl_oat.device import autocast, module_device
 
 
 @dataclass
@@ -66,7 +67,8 @@ class TrainConfig:
     ema_max: float = 0.9999
     """Largest EMA decay."""
     bf16: bool = True
-    """Autocast the forward pass to bfloat16 (a real speed-up on CPUs with AMX)."""
+    """Autocast the forward pass to bfloat16 on the model's device (a real speed-up on CPUs with AMX, and on
+    CUDA)."""
     max_seconds: float | None = None
     """Stop early once training has run this long (the schedule still spans ``steps``)."""
     log_every: int = 50
@@ -134,6 +136,7 @@ def fit(
     if cfg.steps < 1:
         raise ValueError(f"steps must be >= 1, got {cfg.steps}")
     model.train()
+    device = module_device(model)  # the model trains where it lives; batches are moved there
     optimizer, schedule = make_optimizer(model, cfg)
     # parameters only: the buffers (normaliser statistics, masks) are constants copied with the model
     ema = AveragedModel(model, multi_avg_fn=ema_multi_avg_fn(cfg.ema_power, cfg.ema_max))
@@ -162,9 +165,11 @@ def fit(
     while step < cfg.steps and (cfg.max_seconds is None or elapsed < cfg.max_seconds):
         tick = time.perf_counter()
         batch = batches()
+        if device.type != "cpu":
+            batch = batch.to(device, non_blocking=True)
         if hasattr(model, "set_progress"):  # a curriculum (OAT's nested-dropout warm-up) follows the run
             model.set_progress(step / cfg.steps)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+        with autocast(device, enabled=cfg.bf16):
             loss, info = _objective(model, batch)
         if not math.isfinite(loss.item()):
             raise FloatingPointError(f"{log_prefix}: loss became {loss.item()} at step {step}")

@@ -35,8 +35,10 @@ class ChunkTokenizer(nn.Module):
 
     kind: ClassVar[str]
     prefix_decodable: ClassVar[bool] = False
+    """Whether any prefix ``ids[..., :k]`` (1 <= k <= K) decodes (OAT)."""
     variable_length: ClassVar[bool] = False
-    """Whether sequences may end before ``K`` ids (the rest is padding); a policy then needs an end id."""
+    """Whether sequences may end before ``K`` ids (the rest is ``keys.PAD``); a policy then needs an end id, and
+    ``decode`` may fail on some sequences: it then sets ``last_failed [B]`` for the batch it decoded."""
     learned: ClassVar[bool] = False
     """Whether the tokenizer has weights trained by gradient descent (see :mod:`torchrl_oat.training`)."""
 

@@ -12,7 +12,9 @@ zero raw actions (the robot holds still, as the paper's robot does) and ``failur
 
 Examples:
     >>> import torch
-    >>> from torchrl_oat.normalize import ActionNormalizer
+    >>> from torchrl_oat.keys import PAD
+from torchrl_oat.keys import PAD
+from torchrl_oat.normalize import ActionNormalizer
     >>> g = torch.Generator().manual_seed(0)
     >>> chunks = torch.cumsum(torch.randn(200, 8, 2, generator=g) * 0.05, dim=1).clamp(-1, 1)
     >>> tok = FASTTokenizer(ActionNormalizer(-torch.ones(2), torch.ones(2)), horizon=8).fit(chunks)
@@ -32,11 +34,10 @@ import torch
 from scipy.fft import dct, idct
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 
+from torchrl_oat.keys import PAD
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import ChunkTokenizer
 
-PAD = -1
-"""Padding id of ``encode``'s output (a suffix after each sequence's end)."""
 ALPHABET = 256
 """Characters ``0..255`` carry coefficient values; a decoded character beyond is a failure."""
 

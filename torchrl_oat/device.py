@@ -1,0 +1,83 @@
+"""Where models run: device names checked once, bf16 autocast by device type, and a bridge that lets a policy
+on an accelerator drive envs that step on the CPU.
+
+Examples:
+    >>> resolve_device("cpu")
+    device(type='cpu')
+    >>> from torch import nn
+    >>> module_device(nn.Linear(2, 2))
+    device(type='cpu')
+    >>> with autocast(torch.device("cpu"), enabled=True):
+    ...     (torch.ones(2, 2) @ torch.ones(2, 2)).dtype
+    torch.bfloat16
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+
+def resolve_device(name: str | torch.device) -> torch.device:
+    """``"cpu"``, ``"cuda"`` or ``"cuda:N"`` as a ``torch.device``; a CUDA device this machine lacks raises."""
+    try:
+        device = torch.device(name)
+    except RuntimeError as err:
+        raise ValueError(f"device {name!r} is not a torch device name (cpu, cuda, cuda:N)") from err
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"device {name!r}: only cpu and cuda are supported")
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {name!r}: CUDA is not available on this machine (torch {torch.__version__})")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"device {name!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return device
+
+
+def module_device(module: nn.Module) -> torch.device:
+    """The device of ``module``'s first parameter (or buffer); CPU for a module with neither."""
+    for tensor in module.parameters():
+        return tensor.device
+    for tensor in module.buffers():
+        return tensor.device
+    return torch.device("cpu")
+
+
+def autocast(device: torch.device, enabled: bool = True):
+    """bf16 autocast on ``device``'s type (CPU or CUDA); a no-op context when not ``enabled``."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled)
+
+
+def synchronize(device: torch.device) -> None:
+    """Wait for ``device``'s queued work (for timing); nothing to wait for on the CPU."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class OnDevice(TensorDictModuleBase):
+    """Runs ``module`` on its own device for tensordicts that live on the CPU (an env's).
+
+    Reads ``module.in_keys`` (moved to the module's device), writes ``module.out_keys`` back on the CPU.
+    ``getattr`` falls through to the wrapped module (``num_tokens``, ``horizon``...).
+    """
+
+    def __init__(self, module: TensorDictModuleBase):
+        super().__init__()
+        self.module = module
+        self.in_keys, self.out_keys = list(module.in_keys), list(module.out_keys)
+
+    def __getattr__(self, name: str):
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            return getattr(self._modules["module"], name)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        device = module_device(self.module)
+        out = self.module(tensordict.select(*self.in_keys).to(device))
+        return tensordict.update(out.select(*self.out_keys).to(tensordict.device or "cpu"))
+
+
+__all__ = ["OnDevice", "autocast", "module_device", "resolve_device", "synchronize"]

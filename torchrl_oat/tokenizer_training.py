@@ -1,0 +1,77 @@
+"""Train any tokenizer kind on demo windows, with training defaults sized for a 2-core CPU.
+
+``train_tokenizer("oat", windows)`` fits the normaliser on the train episodes' actions, fits the
+non-gradient parts (FAST's BPE), trains learned tokenizers with :func:`torchrl_oat.training.fit` and
+returns the EMA weights as a ready tokenizer.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+from typing import Any
+
+import torch
+
+from torchrl_oat import keys
+from torchrl_oat.device import resolve_device
+from torchrl_oat.normalize import ActionNormalizer
+from torchrl_oat.tokenizers.base import ChunkTokenizer
+from torchrl_oat.tokenizers.factory import build_tokenizer
+from torchrl_oat.training import TrainConfig, ema_model, fit
+from torchrl_oat.windows import DemoWindows
+
+# Sized for at most 5 minutes on a 2-core CPU: many small steps at a high peak lr train further per CPU
+# minute than the reference's batch 256 at lr 5e-5 (which needs ~250k GPU steps).
+TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
+    "oat": {"steps": 2400, "lr": 3e-3, "warmup": 50},
+    "oatx": {"steps": 2400, "lr": 3e-3, "warmup": 50},
+    "quest": {"steps": 2400, "lr": 3e-3, "warmup": 50, "weight_decay": 1e-4},
+}
+BATCH_SIZE = 64
+
+
+def train_config(kind: str, **overrides) -> TrainConfig:
+    """The default :class:`TrainConfig` of a learned ``kind``, updated by ``overrides``."""
+    return TrainConfig(**{**TRAIN_DEFAULTS.get(kind, {}), **overrides})
+
+
+def train_tokenizer(
+    kind: str,
+    windows: DemoWindows,
+    *,
+    cfg: TrainConfig | None = None,
+    batch_size: int = BATCH_SIZE,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
+    logger=None,
+    evaluate=None,
+    eval_every: int = 0,
+    device: str | torch.device = "cpu",
+    **model_overrides,
+) -> ChunkTokenizer:
+    """Fit and (for learned kinds) train a tokenizer on ``windows``' train split; returns it in eval mode.
+
+    Args:
+        kind: one of ``KINDS``.
+        windows: the demo windows (``windows.horizon`` is the chunk length ``H``).
+        cfg: training hyper-parameters (default :func:`train_config`).
+        batch_size: chunks per training step.
+        checkpoint, resume, logger, evaluate, eval_every: see :func:`torchrl_oat.training.fit`.
+        device: where a learned tokenizer trains (and is returned); Bin and FAST stay on the CPU.
+        **model_overrides: tokenizer constructor arguments (``width``, ``num_tokens``...).
+    """
+    normalizer = ActionNormalizer.fit(windows.train_actions)  # stays on the CPU with the demo buffers
+    tok = build_tokenizer(kind, copy.deepcopy(normalizer), windows.horizon, **model_overrides)
+    tok.fit(normalizer.normalize(windows.train[keys.ACTION_CHUNK_KEY]))
+    if not tok.learned:  # Bin and FAST are CPU codecs (scipy, HF tokenizers)
+        return tok.eval()
+    tok.to(resolve_device(device))
+    buffer = windows.buffer("train", batch_size=batch_size)
+
+    def batches():
+        return normalizer.normalize(buffer.sample()[keys.ACTION_CHUNK_KEY])
+
+    ema = fit(tok, batches, cfg or train_config(kind), checkpoint=checkpoint, resume=resume, logger=logger,
+              log_prefix=f"tokenizer_{kind}", evaluate=evaluate, eval_every=eval_every)
+    return ema_model(ema)
