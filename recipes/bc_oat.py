@@ -5,8 +5,9 @@
     python recipes/bc_oat.py --quick --out /tmp/x  # a ~2-minute smoke run (its numbers are not meaningful)
 
 Every stage writes its output atomically into the run directory and is skipped when that output exists;
-``--resume`` continues a killed training stage from its checkpoint. ``results.json``, ``results.md`` and
-``success_latency.png`` summarise the run.
+``--resume`` continues a killed training stage from its checkpoint. ``agent.pt`` is the trained agent in one
+file (:func:`torchrl_oat.agent.load_agent`; ``rl_finetune.py --checkpoint`` takes it). ``results.json``,
+``results.md`` and ``success_latency.png`` summarise the run.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.record.loggers import get_logger
 
 from torchrl_oat import keys, metrics, report
+from torchrl_oat.agent import ChunkAgent, TokenAgent
 from torchrl_oat.bc import TRAIN_DEFAULTS, train_policy
 from torchrl_oat.chunk_policy import ChunkPolicy
 from torchrl_oat.demos import generate_demos, load_demos, package_versions
@@ -167,6 +169,11 @@ def main(args: Args) -> dict:
         policy.save(policy_path)
         seconds["policy"] = time.perf_counter() - tick
         report.write_json(seconds_path, seconds)
+
+    # the trained agent as one file: policy, tokenizer, and what an env needs to serve it
+    contract = {"suite": args.suite, "tasks": meta["tasks"], "num_exec": args.num_exec, "meta": asdict(args)}
+    agent = ChunkAgent(policy, **contract) if tok is None else TokenAgent(tok, policy, **contract)
+    agent.save(out / "agent.pt")
 
     # 4. closed-loop evaluation per prefix length, and latency at batch 1
     prefixes = [k for k in args.prefixes if tok is not None and tok.prefix_decodable and k <= tok.num_tokens] or [None]

@@ -1,6 +1,6 @@
 """Token-space RL fine-tuning of a ``bc_oat.py`` run: evaluate, fine-tune with GRPO or PPO, evaluate again.
 
-    python recipes/rl_finetune.py --checkpoint runs/metaworld-coffee-pull-v3-oat-seed0     # GRPO, k = K
+    python recipes/rl_finetune.py --checkpoint runs/metaworld-mt4-oat-seed0/agent.pt       # GRPO, k = K
     python recipes/rl_finetune.py --checkpoint RUN --algo ppo --num-tokens 2               # PPO acting with OAT2
     python recipes/rl_finetune.py --checkpoint RUN --quick --out /tmp/rl                   # a smoke run
 
@@ -22,18 +22,18 @@ import tyro
 from torchrl.record.loggers import get_logger
 
 from torchrl_oat import report
+from torchrl_oat.agent import TokenAgent, load_agent
 from torchrl_oat.demos import package_versions
 from torchrl_oat.envs import resolve_tasks
 from torchrl_oat.evaluation import evaluate_policy
 from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.rl import RLConfig, finetune
-from torchrl_oat.tokenizers import load_tokenizer
 
 
 @dataclass
 class Args:
     checkpoint: str
-    """A bc_oat.py run directory (tokenizer.pt, policy.pt, results.json)."""
+    """An agent file (bc_oat.py writes RUN/agent.pt), or a bc_oat.py run directory holding one."""
     algo: str = "grpo"
     """grpo (group-relative, no critic) or ppo (critic + GAE)."""
     out: str | None = None
@@ -71,7 +71,9 @@ class Args:
     curve_episodes: int = 50
     """Episodes per task of those evaluations (the first of the same fixed episodes)."""
     seed: int = 0
-    """Seeds the training episodes and the updates (the evaluation episodes follow the run's seed)."""
+    """Seeds the training episodes and the updates (the evaluation episodes follow the agent's bc_oat seed)."""
+    num_envs_eval: int | None = None
+    """Envs stepped together in the evaluations (default: the agent's bc_oat setting, else 8)."""
     logger: str = "csv"
     """TorchRL logger: csv, tensorboard or wandb (the latter two if installed)."""
     resume: bool = False
@@ -82,20 +84,23 @@ class Args:
 
 def main(args: Args) -> dict:
     start = time.perf_counter()
-    run = Path(args.checkpoint)
-    for name in ("tokenizer.pt", "policy.pt", "results.json"):
-        if not (run / name).exists():
-            raise SystemExit(f"--checkpoint {run}: no {name}; give a bc_oat.py run directory with a token policy")
-    bc = json.loads((run / "results.json").read_text())["config"]
-    tok, policy = load_tokenizer(run / "tokenizer.pt"), TokenPolicy.load(run / "policy.pt")
-    task_set = resolve_tasks(bc["suite"], bc["tasks"])
-    tasks = task_set if args.tasks is None else resolve_tasks(bc["suite"], args.tasks)
+    try:
+        agent = load_agent(args.checkpoint)
+    except (ValueError, FileNotFoundError) as err:
+        raise SystemExit(f"--checkpoint: {err}") from None
+    if not isinstance(agent, TokenAgent):
+        raise SystemExit(f"--checkpoint {args.checkpoint}: a continuous ChunkAgent; RL here acts in token space")
+    run = Path(args.checkpoint).parent if Path(args.checkpoint).is_file() else Path(args.checkpoint)
+    tok, policy, bc = agent.tokenizer, agent.policy, agent.meta
+    eval_seed, eval_envs = bc.get("seed", 0), args.num_envs_eval or bc.get("num_envs", 8)
+    task_set = agent.tasks
+    tasks = task_set if args.tasks is None else resolve_tasks(agent.suite, args.tasks)
     if args.quick:
         args.iterations, args.group_size, args.num_envs, args.trajs_per_iter = 2, 2, 2, 4
         args.eval_episodes = args.curve_episodes = 1
     options = {f.name: getattr(args, f.name) for f in fields(RLConfig) if hasattr(args, f.name)}
     try:
-        cfg = RLConfig(**options, max_seconds=60 * args.minutes, num_exec=bc["num_exec"])
+        cfg = RLConfig(**options, max_seconds=60 * args.minutes, num_exec=agent.num_exec)
     except ValueError as err:
         raise SystemExit(str(err)) from err
     k = cfg.num_tokens or tok.num_tokens
@@ -108,8 +113,8 @@ def main(args: Args) -> dict:
         path = out / "eval" / f"{name}.json"
         if path.exists():
             return json.loads(path.read_text())
-        result = evaluate_policy(policy, bc["suite"], tasks, tokenizer=tok, episodes_per_task=episodes, num_tokens=k,
-                                 num_envs=bc["num_envs"], num_exec=bc["num_exec"], seed=bc["seed"], task_set=task_set)
+        result = evaluate_policy(policy, agent.suite, tasks, tokenizer=tok, episodes_per_task=episodes, num_tokens=k,
+                                 num_envs=eval_envs, num_exec=agent.num_exec, seed=eval_seed, task_set=task_set)
         if name in ("before", "after"):
             report.write_json(path, result)
         return result
@@ -121,11 +126,13 @@ def main(args: Args) -> dict:
     if policy_path.exists():
         policy, record = TokenPolicy.load(policy_path), json.loads((out / "record.json").read_text())
     else:
-        record = finetune(policy, tok, bc["suite"], tasks, cfg, seed=args.seed, checkpoint=out / "rl.ckpt",
+        record = finetune(policy, tok, agent.suite, tasks, cfg, seed=args.seed, checkpoint=out / "rl.ckpt",
                           resume=args.resume, logger=logger, eval_every=args.eval_every, task_set=task_set,
                           evaluate=lambda p: evaluate("curve", args.curve_episodes)["success"])
         report.write_json(out / "record.json", record)
         policy.save(policy_path)
+        TokenAgent(tok, policy, suite=agent.suite, tasks=agent.tasks, num_exec=agent.num_exec,
+                   meta={**agent.meta, "rl": asdict(cfg)}).save(out / "agent.pt")
     after = evaluate("after", args.eval_episodes)
     print(f"after:  success {after['success']:.3f} ({record['env_steps']} env steps, {record['iteration']} "
           f"iterations, {record['seconds']:.0f} s of fine-tuning)")
@@ -142,7 +149,7 @@ def main(args: Args) -> dict:
         "config": {**asdict(args), "rl": asdict(cfg), "bc": bc}, "versions": package_versions(),
     }
     report.write_json(out / "results.json", results)
-    (out / "results.md").write_text(report.rl_table(results))
+    report.write_text(out / "results.md", report.rl_table(results))
     report.plot_rl_curve(results, out / "success_curve.png")
     print(report.rl_table(results))
     print(f"results -> {out / 'results.json'} ({results['wall_s']:.0f} s)")

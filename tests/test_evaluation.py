@@ -57,7 +57,7 @@ def test_evaluate_policy_is_reproducible_over_fixed_episodes():
     assert a["episodes"] == 6 and set(a["success_by_task"]) == {"coffee-pull-v3", "box-close-v3"}
     assert a["success_by_task"] == b["success_by_task"] and a["env_steps"] == b["env_steps"]
     assert 0 < a["env_steps"] <= 6 * 40 and a["env_steps"] / 16 <= a["decisions"] <= 6 * 3
-    assert policy.default_num_tokens == 2
+    assert not hasattr(policy, "default_num_tokens")  # k is an argument, not state
 
 
 def test_decision_latency_is_measured():

@@ -103,8 +103,11 @@ def test_special_ids_are_never_emitted():
 def test_prefix_lengths_and_bad_input():
     policy = small()
     assert policy(obs(), num_tokens=3)[keys.ACTION_TOKENS_KEY].shape == (4, 3)
-    policy.default_num_tokens = 2
-    assert policy(obs())[keys.ACTION_TOKENS_KEY].shape == (4, 2)
+    actor = policy.with_prefix(2)
+    assert actor(obs())[keys.ACTION_TOKENS_KEY].shape == (4, 2) and actor.num_tokens == 8
+    assert policy(obs())[keys.ACTION_TOKENS_KEY].shape == (4, 8)  # the policy itself is unchanged
+    with pytest.raises(ValueError, match="num_tokens"):
+        policy.with_prefix(9)
     with pytest.raises(ValueError, match="num_tokens"):
         policy(obs(), num_tokens=9)
     with pytest.raises(ValueError, match="observation_history"):

@@ -94,13 +94,30 @@ def test_bc_oat_quick(bc_quick_run):
     assert results["tokens_per_chunk"] == 8 and results["wall_s"] > 0 and results["eval_env_steps"] > 0
     assert results["config"]["tokenizer"] == "oat" and "torch" in results["versions"]
     assert set(results["tokenizer"]["val_mse_by_prefix"]) == {"1", "2", "4", "8"}
-    for name in ("tokenizer.pt", "policy.pt", "success_latency.png", "results.md", "eval/k8.json"):
+    for name in ("tokenizer.pt", "policy.pt", "agent.pt", "success_latency.png", "results.md", "eval/k8.json"):
         assert (out / name).exists(), name
     assert "| k | success |" in stdout
     # every stage's output exists: a rerun skips them all and reports the same evaluation
     again = run("recipes/bc_oat.py", "--quick", "--out", str(out), "--demos-dir", str(out.parent / "demos"))
     assert "| k | success |" in again
     assert json.loads((out / "results.json").read_text())["success_by_prefix"] == results["success_by_prefix"]
+
+
+def test_agent_file_alone_rebuilds_the_recipes_env_and_evaluation(bc_quick_run):
+    """The agent file carries what the env needs: evaluating it with only the file's contents reproduces the
+    recipe's k = 2 evaluation (same fixed episodes)."""
+    from torchrl_oat.agent import TokenAgent, load_agent
+    from torchrl_oat.evaluation import evaluate_policy
+
+    out, _ = bc_quick_run
+    agent = load_agent(out)  # a run directory works too
+    results = json.loads((out / "results.json").read_text())
+    assert isinstance(agent, TokenAgent) and agent.tasks == list(results["expert_success"])
+    assert agent.num_exec == results["config"]["num_exec"] and agent.meta["seed"] == results["config"]["seed"]
+    again = evaluate_policy(agent.policy, agent.suite, agent.tasks, tokenizer=agent.tokenizer, num_tokens=2,
+                            episodes_per_task=results["config"]["eval_episodes"], num_exec=agent.num_exec,
+                            num_envs=agent.meta["num_envs"], seed=agent.meta["seed"], progress=False)
+    assert again["success_by_task"] == results["success_by_prefix_by_task"]["2"]
 
 
 def test_rl_finetune_quick(bc_quick_run, tmp_path):
@@ -113,7 +130,8 @@ def test_rl_finetune_quick(bc_quick_run, tmp_path):
     assert results["iterations"] == 2 and results["env_steps"] > 0 and results["wall_s"] > 0
     assert results["config"]["algo"] == "grpo" and results["config"]["rl"]["group_size"] == 2
     assert len(results["train_curve"]) == 2 and results["curve"][0]["env_steps"] == 0
-    for name in ("policy.pt", "record.json", "rl.ckpt", "success_curve.png", "results.md", "eval/before.json"):
+    for name in ("policy.pt", "agent.pt", "record.json", "rl.ckpt", "success_curve.png", "results.md",
+                 "eval/before.json"):
         assert (out / name).exists(), name
     assert "| before |" in stdout
     # a fine-tuned policy loads; a rerun skips every stage; PPO on a prefix runs too
@@ -125,7 +143,7 @@ def test_rl_finetune_quick(bc_quick_run, tmp_path):
 
 
 @pytest.mark.parametrize(("flags", "message"), [(["--algo", "sac"], "algo must be one of"),
-                                               (["--checkpoint", "/nonexistent"], "no tokenizer.pt")])
+                                               (["--checkpoint", "/nonexistent"], "No such file")])
 def test_rl_finetune_rejects_bad_flags(bc_quick_run, tmp_path, flags, message):
     args = ["--checkpoint", str(bc_quick_run[0]), "--out", str(tmp_path), *flags]
     proc = subprocess.run([sys.executable, "recipes/rl_finetune.py", *args], cwd=ROOT, capture_output=True,

@@ -143,7 +143,7 @@ def test_finetune_ppo_on_a_prefix_with_evaluations():
     policy = small_policy(oat)
     calls = []
     record = finetune(policy, oat, "metaworld", TASK, tiny_cfg(algo="ppo", reward="sum", iterations=2, num_tokens=2),
-                      evaluate=lambda p: calls.append(p.default_num_tokens) or 0.5, eval_every=1)
+                      evaluate=lambda p: calls.append(p.prefix) or 0.5, eval_every=1)
     assert [e["success"] for e in record["evals"]] == [0.5, 0.5] and calls == [2, 2]  # acting with k = 2
     assert "loss_critic" in record["history"][0] and record["history"][0]["updates"] >= 1
 

@@ -24,8 +24,9 @@ _EXPORTS = {
     "torchrl_oat.normalize": ["ActionNormalizer"],
     "torchrl_oat.keys": ["PAD"],
     "torchrl_oat.transforms": ["OATTokenize", "OATDetokenize", "ExecuteChunk"],
-    # policies, losses, training
-    "torchrl_oat.policy": ["TokenPolicy"],
+    # a trained agent (one file), policies, losses, training
+    "torchrl_oat.agent": ["TokenAgent", "ChunkAgent", "load_agent"],
+    "torchrl_oat.policy": ["TokenPolicy", "PrefixActor"],
     "torchrl_oat.chunk_policy": ["ChunkPolicy"],
     "torchrl_oat.objectives": ["TokenBCLoss", "TokenPPOLoss"],
     "torchrl_oat.training": ["TrainConfig", "fit"],

@@ -45,14 +45,32 @@ def read_payload(path: str | os.PathLike, file_format: str, what: str) -> dict:
     return payload
 
 
+def cpu_state(module: torch.nn.Module) -> dict:
+    """``module.state_dict()`` with every tensor on the CPU (extra state, e.g. FAST's BPE, as it is)."""
+    return {k: v.cpu() if isinstance(v, torch.Tensor) else v for k, v in module.state_dict().items()}
+
+
+def module_payload(module: torch.nn.Module, file_format: str) -> dict:
+    """``module.config`` and its state dict (buffers included, on the CPU), tagged with ``file_format``."""
+    return {"format": file_format, "config": module.config,
+            "state_dict": cpu_state(module)}
+
+
+def module_from_payload(cls: type, payload: dict, file_format: str, where: str = "payload") -> Any:
+    """Rebuild ``cls(**config)`` from :func:`module_payload`'s dict, in eval mode."""
+    if not isinstance(payload, dict) or payload.get("format") != file_format:
+        raise ValueError(f"{where} is not a {file_format} module")
+    module = cls(**payload["config"])
+    module.load_state_dict(payload["state_dict"])
+    return module.eval()
+
+
 def save_module(module: torch.nn.Module, path: str | os.PathLike, file_format: str) -> None:
-    """Write ``module.config`` and its state dict (buffers included) to one file, atomically."""
-    write_atomic({"format": file_format, "config": module.config, "state_dict": module.state_dict()}, path)
+    """Write :func:`module_payload` to one file, atomically."""
+    write_atomic(module_payload(module, file_format), path)
 
 
 def load_module(cls: type, path: str | os.PathLike, file_format: str) -> Any:
     """Rebuild ``cls(**config)`` from a file written by :func:`save_module`, in eval mode."""
-    payload = read_payload(path, file_format, f"{file_format} checkpoint")
-    module = cls(**payload["config"])
-    module.load_state_dict(payload["state_dict"])
-    return module.eval()
+    return module_from_payload(cls, read_payload(path, file_format, f"{file_format} checkpoint"), file_format,
+                               str(path))

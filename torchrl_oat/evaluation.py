@@ -118,8 +118,8 @@ def evaluate_policy(
     env = (ParallelEnv(len(factories), factories, mp_start_method="fork") if parallel
            else SerialEnv(len(factories), factories))
     max_decisions = -(-(max_steps or DEFAULT_MAX_STEPS[suite]) // num_exec)
-    if hasattr(policy, "default_num_tokens"):
-        policy.default_num_tokens = num_tokens or policy.num_tokens
+    if hasattr(policy, "with_prefix"):  # a token policy: decide with k ids, without changing the policy
+        policy = policy.with_prefix(num_tokens)
     if module_device(policy).type != "cpu":
         policy = OnDevice(policy)  # observations go to the policy's device, its outputs come back
     wins = {task: [] for task in task_list}

@@ -192,8 +192,6 @@ class TokenPolicy(TensorDictModuleBase):
         self.in_keys = [keys.OBS_HISTORY, keys.TASK]
         self.out_keys = [keys.ACTION_TOKENS_KEY, TOKEN_LOG_PROB_KEY, LOG_PROB_KEY]
         self.num_tokens, self.obs_horizon, self.temperature, self.top_k = num_tokens, obs_horizon, temperature, top_k
-        self.default_num_tokens = num_tokens
-        """``k`` used by ``forward`` when none is passed (set it to act with a prefix)."""
         self.eos = vocab_size if variable_length else None
         self.num_outputs = vocab_size + int(variable_length)  # ids the head scores
         self.bos = self.num_outputs  # input only
@@ -328,15 +326,21 @@ class TokenPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase, num_tokens: int | None = None) -> TensorDictBase:
         """Write ids, per-token log-probs and their sum for the observations in ``tensordict``.
 
-        ``num_tokens`` defaults to the attribute ``default_num_tokens`` (``K`` unless set), so an env
-        rollout or a collector can run the policy with a prefix.
+        ``num_tokens``: the prefix ``k`` (default all ``K``); :meth:`with_prefix` gives a module that always
+        uses one, for an env rollout or a collector.
         """
         batch = tensordict.batch_size
-        ids, logps = self.sample(tensordict, num_tokens or self.default_num_tokens)
+        ids, logps = self.sample(tensordict, num_tokens)
         tensordict.set(keys.ACTION_TOKENS_KEY, ids.reshape(*batch, -1))
         tensordict.set(TOKEN_LOG_PROB_KEY, logps.reshape(*batch, -1))
         tensordict.set(LOG_PROB_KEY, logps.sum(-1).reshape(batch))
         return tensordict
+
+    def with_prefix(self, prefix: int | None) -> PrefixActor:
+        """This policy deciding with ``prefix`` ids (``None``: all ``K``); the policy itself is not changed."""
+        if prefix is not None and not 1 <= prefix <= self.num_tokens:
+            raise ValueError(f"num_tokens must be in [1, {self.num_tokens}], got {prefix}")
+        return PrefixActor(self, prefix)
 
     # -- persistence ---------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
@@ -348,3 +352,23 @@ class TokenPolicy(TensorDictModuleBase):
         """Restore a policy written by :meth:`save`."""
         return load_module(cls, path, FILE_FORMAT)
 
+
+class PrefixActor(TensorDictModuleBase):
+    """A :class:`TokenPolicy` deciding with a fixed prefix ``k`` (shares the policy's weights, changes nothing).
+
+    Attributes fall through to the policy (``num_tokens``, ``config``...).
+    """
+
+    def __init__(self, policy: TokenPolicy, prefix: int | None):
+        super().__init__()
+        self.policy, self.prefix = policy, prefix
+        self.in_keys, self.out_keys = list(policy.in_keys), list(policy.out_keys)
+
+    def __getattr__(self, name: str):
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            return getattr(self._modules["policy"], name)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.policy(tensordict, num_tokens=self.prefix)

@@ -60,7 +60,7 @@ from torchrl_oat.critic import make_critic
 from torchrl_oat.envs import episode_seed, resolve_tasks
 from torchrl_oat.evaluation import make_eval_env
 from torchrl_oat.objectives import TokenPPOLoss
-from torchrl_oat.policy import TokenPolicy
+from torchrl_oat.policy import PrefixActor, TokenPolicy
 from torchrl_oat.tokenizers.base import ChunkTokenizer
 from torchrl_oat.transforms import REWARDS
 
@@ -178,7 +178,7 @@ def finetune(
     checkpoint: str | os.PathLike | None = None,
     resume: bool = False,
     logger=None,
-    evaluate: Callable[[TokenPolicy], float] | None = None,
+    evaluate: Callable[[PrefixActor], float] | None = None,
     eval_every: int = 0,
     task_set: str | Sequence[str] | None = None,
 ) -> dict:
@@ -193,7 +193,8 @@ def finetune(
         checkpoint: where to write the state after every iteration (policy, critic, optimiser, record).
         resume: continue from ``checkpoint`` if it exists.
         logger: a TorchRL logger (``rl/*`` scalars per iteration).
-        evaluate: called as ``evaluate(policy) -> success`` every ``eval_every`` iterations (the curve).
+        evaluate: called as ``evaluate(actor) -> success`` (the policy acting with k ids) every ``eval_every``
+            iterations (the curve).
         eval_every: evaluation period in iterations (0: never).
         task_set: the task set of the policy's one-hot, when ``tasks`` is a part of it (default: ``tasks``).
 
@@ -210,7 +211,6 @@ def finetune(
         raise ValueError(f"num_tokens={k}: the policy writes 1..{policy.num_tokens} ids and {tokenizer.kind} "
                          f"decodes {'any prefix' if tokenizer.prefix_decodable else f'exactly {tokenizer.num_tokens}'}")
     policy.eval()  # no dropout: the recorded log-probs are the ones get_dist recomputes
-    policy.default_num_tokens = k
     reference = copy.deepcopy(policy).requires_grad_(False) if cfg.kl_coef > 0 else None
     critic = make_critic(policy, width=policy.config["width"]) if cfg.algo == "ppo" else None
     loss = TokenPPOLoss(policy, critic, reference=reference, kl_coef=cfg.kl_coef,
@@ -243,7 +243,7 @@ def finetune(
                                 keep_return_bounds=(0.0, 1.0) if cfg.reward == "success" else None)
     env = rollout_env(policy, tokenizer, suite, task_list, cfg, seed=seed, start=record["iteration"],
                       task_set=task_set)
-    collector = Collector(env, policy, frames_per_batch=cfg.num_envs, total_frames=-1,
+    collector = Collector(env, policy.with_prefix(k), frames_per_batch=cfg.num_envs, total_frames=-1,
                           trajs_per_batch=cfg.trajs_per_iter, traj_format="cat",
                           exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
     bar = tqdm(total=cfg.iterations, initial=record["iteration"], desc=f"rl {cfg.algo} k={k}",
@@ -265,7 +265,7 @@ def finetune(
             record["history"].append({"iteration": record["iteration"], "env_steps": record["env_steps"], **figures})
             if evaluate is not None and eval_every and record["iteration"] % eval_every == 0:
                 record["evals"].append({"iteration": record["iteration"], "env_steps": record["env_steps"],
-                                        "success": evaluate(policy)})
+                                        "success": evaluate(policy.with_prefix(k))})
                 figures["eval_success"] = record["evals"][-1]["success"]
             if logger is not None:
                 for name, value in figures.items():

@@ -17,7 +17,7 @@ from typing import Any, ClassVar
 import torch
 from torch import nn
 
-from torchrl_oat.checkpoint import read_payload, write_atomic
+from torchrl_oat.checkpoint import cpu_state, read_payload, write_atomic
 from torchrl_oat.normalize import ActionNormalizer
 
 FILE_FORMAT = "torchrl_oat.tokenizer/1"
@@ -88,18 +88,24 @@ class ChunkTokenizer(nn.Module):
         if not torch.isfinite(chunk).all():
             raise ValueError("chunk contains NaN/inf")
 
+    def check_prefix(self, prefix: int | None) -> None:
+        """Raise ``ValueError`` unless a decision may use ``prefix`` ids (``None``: all ``K``): any
+        ``1 <= k <= K`` for a prefix-decodable tokenizer, else exactly ``K``."""
+        if prefix is None:
+            return
+        if self.prefix_decodable:
+            if not 1 <= prefix <= self.num_tokens:
+                raise ValueError(f"a prefix must hold 1 to {self.num_tokens} ids, got {prefix}")
+        elif prefix != self.num_tokens:
+            raise ValueError(f"{self.kind} decodes exactly {self.num_tokens} ids (not prefix-decodable), got {prefix}")
+
     def check_ids(self, ids: torch.Tensor) -> None:
         """Raise ``ValueError`` unless ``ids`` is an integer tensor ``[*B, k]`` with a valid ``k`` and values."""
         if not isinstance(ids, torch.Tensor) or ids.is_floating_point() or ids.is_complex() or ids.dtype == torch.bool:
             raise ValueError(f"ids must be an integer tensor, got {getattr(ids, 'dtype', type(ids))}")
         if ids.ndim < 1:
             raise ValueError("ids must have a token dimension [*B, k]")
-        k = ids.shape[-1]
-        if self.prefix_decodable:
-            if not 1 <= k <= self.num_tokens:
-                raise ValueError(f"a prefix must hold 1 to {self.num_tokens} ids, got {k}")
-        elif k != self.num_tokens:
-            raise ValueError(f"{self.kind} decodes exactly {self.num_tokens} ids (not prefix-decodable), got {k}")
+        self.check_prefix(ids.shape[-1])
         if ids.numel() and (ids.min() < 0 or ids.max() >= self.vocab_size):
             raise ValueError(f"ids must lie in [0, {self.vocab_size}), got range [{ids.min()}, {ids.max()}]")
 
@@ -140,27 +146,38 @@ class ChunkTokenizer(nn.Module):
         raise NotImplementedError
 
     # -- persistence ---------------------------------------------------------------------------------
-    def save(self, path: str | os.PathLike) -> None:
-        """Write kind, config, normaliser statistics and weights to one file, atomically."""
-        write_atomic({"format": FILE_FORMAT, "kind": self.kind, "horizon": self.horizon, "config": self.config,
-                      "action_dim": self.action_dim, "state_dict": self.state_dict()}, path)
+    def payload(self) -> dict[str, Any]:
+        """Kind, config, normaliser statistics and weights (CPU tensors): what :meth:`save` writes."""
+        state = cpu_state(self)
+        return {"format": FILE_FORMAT, "kind": self.kind, "horizon": self.horizon, "config": self.config,
+                "action_dim": self.action_dim, "state_dict": state}
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> ChunkTokenizer:
-        """Restore a tokenizer saved with :meth:`save`; ``cls`` other than the base checks the kind."""
-        payload = read_payload(path, FILE_FORMAT, "torchrl_oat tokenizer file")
+    def from_payload(cls, payload: dict[str, Any], where: str = "payload") -> ChunkTokenizer:
+        """Rebuild a tokenizer from :meth:`payload` (``where`` names its source in errors)."""
+        import torchrl_oat.tokenizers  # noqa: F401  (registers every kind)
+
         kind = payload["kind"]
         if kind not in REGISTRY:
-            raise ValueError(f"{path}: unknown tokenizer kind {kind!r}; known: {', '.join(sorted(REGISTRY))}")
+            raise ValueError(f"{where}: unknown tokenizer kind {kind!r}; known: {', '.join(sorted(REGISTRY))}")
         if cls is not ChunkTokenizer and not issubclass(REGISTRY[kind], cls):
-            raise ValueError(f"{path} holds a {kind!r} tokenizer, not a {cls.kind!r} one")
+            raise ValueError(f"{where} holds a {kind!r} tokenizer, not a {cls.kind!r} one")
         normalizer = ActionNormalizer(torch.zeros(payload["action_dim"]), torch.zeros(payload["action_dim"]))
         tok = REGISTRY[kind](normalizer, payload["horizon"], **payload["config"])
         try:
             tok.load_state_dict(payload["state_dict"])
         except RuntimeError as err:
-            raise ValueError(f"{path}: weights do not match the {kind!r} config: {err}") from err
+            raise ValueError(f"{where}: weights do not match the {kind!r} config: {err}") from err
         return tok.eval()
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write :meth:`payload` to one file, atomically."""
+        write_atomic(self.payload(), path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> ChunkTokenizer:
+        """Restore a tokenizer saved with :meth:`save`; ``cls`` other than the base checks the kind."""
+        return cls.from_payload(read_payload(path, FILE_FORMAT, "torchrl_oat tokenizer file"), str(path))
 
     def extra_repr(self) -> str:
         return f"H={self.horizon}, D={self.action_dim}, K={self.num_tokens}, V={self.vocab_size}"
