@@ -119,5 +119,5 @@ def test_bad_agents_and_old_files_are_refused(tmp_path):
     with pytest.raises(ValueError, match="not a torchrl_oat agent file"):
         load_agent(old / "policy.pt")
     write_atomic({"format": "torchrl_oat.agent/0"}, tmp_path / "v0.pt")
-    with pytest.raises(ValueError, match="not a torchrl_oat agent file"):
+    with pytest.raises(ValueError, match="old format 'torchrl_oat.agent/0'"):
         load_agent(tmp_path / "v0.pt")

@@ -157,3 +157,26 @@ def test_token_bc_loss_ignores_padding():
     targets = torch.tensor([1, 2, 30, 3, 30])  # EOS = 30 once per sequence, nothing after
     rows = logits[[0, 0, 0, 1, 1], [0, 1, 2, 0, 1]]
     torch.testing.assert_close(loss, torch.nn.functional.cross_entropy(rows, targets))
+
+
+def test_an_old_format_policy_file_is_refused_by_name(tmp_path):
+    from torchrl_oat.checkpoint import write_atomic
+
+    write_atomic({"format": "torchrl_oat.policy/1", "config": {}, "state_dict": {}}, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="old format 'torchrl_oat.policy/1'"):
+        TokenPolicy.load(tmp_path / "old.pt")
+
+
+def test_cached_sampling_equals_the_full_forward_of_the_shared_block():
+    """The KV-cache step of the package's transformer block gives the same ids as recomputing the prefix."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    policy = small()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        cached, _ = policy.sample(obs(), use_cache=True)
+        full, _ = policy.sample(obs(), use_cache=False)
+    assert torch.equal(cached, full)
+    with torch.no_grad():
+        logits = policy.teacher_forced(obs(), cached)  # the sampled (greedy) ids are each position's argmax
+    top = logits[..., : policy.num_outputs].argmax(-1)
+    assert torch.equal(top, cached)

@@ -371,7 +371,7 @@ def test_training_attention_equals_sdpa_in_either_score_layout(keys):
     match ``scaled_dot_product_attention`` with the same additive mask, forward and backward."""
     import torch.nn.functional as F
 
-    from torchrl_oat.tokenizers.layers import SHORT_KEYS, Attention
+    from torchrl_oat.transformer import SHORT_KEYS, Attention
 
     assert (keys < SHORT_KEYS) == (keys == 8)  # one case per layout
     torch.manual_seed(0)

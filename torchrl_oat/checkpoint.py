@@ -40,7 +40,11 @@ def read_payload(path: str | os.PathLike, file_format: str, what: str) -> dict:
         raise
     except Exception as err:  # noqa: BLE001 - any unpickling failure means a corrupted file
         raise ValueError(f"{path} is not a readable {what} (corrupted?): {err}") from err
-    if not isinstance(payload, dict) or payload.get("format") != file_format:
+    found = payload.get("format") if isinstance(payload, dict) else None
+    if isinstance(found, str) and found != file_format and found.split("/")[0] == file_format.split("/")[0]:
+        raise ValueError(f"{path} is a {what} in the old format {found!r}; this version reads {file_format!r} "
+                         "only: retrain it (or load it with the release that wrote it)")
+    if found != file_format:
         raise ValueError(f"{path} is not a {what}")
     return payload
 

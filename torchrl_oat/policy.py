@@ -31,7 +31,6 @@ Examples:
 
 from __future__ import annotations
 
-import math
 import os
 
 import torch
@@ -45,13 +44,14 @@ from torchrl_oat import keys
 from torchrl_oat.checkpoint import load_module, save_module
 from torchrl_oat.keys import PAD
 from torchrl_oat.normalize import ActionNormalizer
-from torchrl_oat.tokenizers.layers import RowDropout
+from torchrl_oat.transformer import Block, additive, causal_mask, ff_width
 
 TOKEN_LOG_PROB_KEY = ("vla_action", "token_log_prob")
 """Per-token log-probabilities ``[*B, k]`` of the ids the policy wrote (0 after a sequence's end)."""
 LOG_PROB_KEY = "action_log_prob"
 """Their sum ``[*B]``: the log-probability of the whole id sequence (TorchRL's default log-prob key)."""
-FILE_FORMAT = "torchrl_oat.policy/1"
+FILE_FORMAT = "torchrl_oat.policy/2"
+"""Version 2: the decoder is the package's :class:`~torchrl_oat.transformer.Block` (version 1 files do not load)."""
 
 
 class ObsEncoder(nn.Module):
@@ -75,59 +75,6 @@ class ObsEncoder(nn.Module):
         B, To, _ = obs.shape
         x = torch.cat([self.normalizer.normalize(obs), task[:, None].expand(B, To, -1)], dim=-1)  # [B, To, O + T]
         return self.mlp(x) + self.time
-
-
-class DecoderBlock(nn.Module):
-    """Pre-norm block: causal self-attention, cross-attention to the memory, GELU feed-forward.
-
-    ``forward`` runs a whole sequence (training, uncached sampling) with attention written out (SDPA's bf16
-    backward is slow on CPUs, FACTS §6). :meth:`step` runs one new position against a KV cache, calling
-    the functional ops on the weights directly: at batch 1 a decision is hundreds of tiny ops, and module
-    calls and extra reshapes are a measurable part of its latency. LayerNorm (not RMSNorm): on this CPU
-    ``layer_norm`` is 2.5x faster than ``rms_norm`` at width 128.
-    """
-
-    def __init__(self, dim: int, heads: int, dropout: float = 0.0):
-        super().__init__()
-        if dim % heads:
-            raise ValueError(f"width {dim} is not divisible by {heads} heads")
-        self.heads = heads
-        self.drop = RowDropout(dropout)
-        self.norm1, self.norm2, self.norm3 = nn.LayerNorm(dim), nn.LayerNorm(dim), nn.LayerNorm(dim)
-        self.qkv, self.proj = nn.Linear(dim, 3 * dim), nn.Linear(dim, dim)
-        self.q, self.cross_proj = nn.Linear(dim, dim), nn.Linear(dim, dim)
-        self.fc1, self.fc2 = nn.Linear(dim, 4 * dim), nn.Linear(4 * dim, dim)
-
-    def forward(self, x: torch.Tensor, mk: torch.Tensor, mv: torch.Tensor, causal: torch.Tensor) -> torch.Tensor:
-        """``x [B, T, d]``, memory keys/values ``[B, h, M, d/h]``, additive ``causal [T, T]`` → ``[B, T, d]``."""
-        B, T, d = x.shape
-        h = self.heads
-        scale = 1.0 / math.sqrt(d // h)
-        q, k, v = self.qkv(self.norm1(x)).view(B, T, 3, h, d // h).permute(2, 0, 3, 1, 4)  # 3 x [B, h, T, d/h]
-        att = ((q @ k.transpose(-2, -1)) * scale + causal.to(q.dtype)).softmax(-1)  # [B, h, T, T]
-        x = x + self.drop(self.proj((att @ v).transpose(1, 2).reshape(B, T, d)))
-        q = self.q(self.norm2(x)).view(B, T, h, d // h).transpose(1, 2)  # [B, h, T, d/h]
-        att = ((q @ mk.transpose(-2, -1)) * scale).softmax(-1)  # [B, h, T, M]
-        x = x + self.drop(self.cross_proj((att @ mv).transpose(1, 2).reshape(B, T, d)))
-        return x + self.drop(self.fc2(F.gelu(self.fc1(self.norm3(x)), approximate="tanh")))
-
-    def step(self, x: torch.Tensor, mk: torch.Tensor, mv: torch.Tensor, cache: torch.Tensor,
-             pos: int) -> torch.Tensor:
-        """One position ``x [B, 1, d]`` at index ``pos``; writes its keys/values into ``cache [2, B, h, L, d/h]``."""
-        B, _, d = x.shape
-        h = self.heads
-        q, k, v = F.linear(F.layer_norm(x, (d,), self.norm1.weight, self.norm1.bias), self.qkv.weight,
-                           self.qkv.bias).view(B, 3, h, 1, d // h).unbind(1)  # 3 x [B, h, 1, d/h]
-        cache[0, :, :, pos : pos + 1] = k
-        cache[1, :, :, pos : pos + 1] = v
-        y = F.scaled_dot_product_attention(q, cache[0, :, :, : pos + 1], cache[1, :, :, : pos + 1])  # [B, h, 1, d/h]
-        x = x + F.linear(y.view(B, 1, d), self.proj.weight, self.proj.bias)  # one position: [B, h, 1, e] is [B, 1, d]
-        q = F.linear(F.layer_norm(x, (d,), self.norm2.weight, self.norm2.bias), self.q.weight,
-                     self.q.bias).view(B, h, 1, d // h)
-        y = F.scaled_dot_product_attention(q, mk, mv)  # [B, h, 1, d/h]
-        x = x + F.linear(y.view(B, 1, d), self.cross_proj.weight, self.cross_proj.bias)
-        y = F.linear(F.layer_norm(x, (d,), self.norm3.weight, self.norm3.bias), self.fc1.weight, self.fc1.bias)
-        return x + F.linear(F.gelu(y, approximate="tanh"), self.fc2.weight, self.fc2.bias)
 
 
 def after_end(pad: torch.Tensor) -> torch.Tensor:
@@ -199,13 +146,14 @@ class TokenPolicy(TensorDictModuleBase):
         self.encoder = ObsEncoder(normalizer, num_tasks, obs_horizon, width)
         self.embed = nn.Embedding(self.num_outputs + 1, width)
         self.pos = nn.Parameter(torch.randn(num_tokens, width) * 0.02)  # [K, d]
-        self.blocks = nn.ModuleList(DecoderBlock(width, heads, dropout) for _ in range(depth))
+        # the package's transformer block; the memory's cross keys/values come from memory_kv, and the tanh
+        # GELU is cheaper at batch 1
+        self.blocks = nn.ModuleList(Block(width, heads, ff_width(width), dropout, cross=True, context_proj=False,
+                                          gelu="tanh") for _ in range(depth))
         self.memory_kv = nn.Linear(width, 2 * depth * width)  # every layer's cross keys/values in one matmul
         self.norm = nn.LayerNorm(width)
         nn.init.normal_(self.embed.weight, std=0.02)
-        causal = torch.zeros(num_tokens, num_tokens).masked_fill(
-            ~torch.ones(num_tokens, num_tokens, dtype=torch.bool).tril(), float("-inf"))
-        self.register_buffer("causal", causal, persistent=False)  # [K, K] additive
+        self.register_buffer("causal", additive(causal_mask(num_tokens)), persistent=False)  # [K, K] additive
 
     # -- pieces --------------------------------------------------------------------------------------
     def _memory(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -249,7 +197,7 @@ class TokenPolicy(TensorDictModuleBase):
         mk, mv = self._memory(td)
         x = self.embed(self._inputs(ids.reshape(-1, k))) + self.pos[:k]  # [B, k, d]
         for i, block in enumerate(self.blocks):
-            x = block(x, mk[i], mv[i], self.causal[:k, :k])
+            x = block(x, mask=self.causal[:k, :k], context_kv=(mk[i], mv[i]))
         return self._head(x).reshape(*batch, k, -1)
 
     def logits(self, td: TensorDictBase, ids: torch.Tensor | None = None) -> torch.Tensor:
@@ -301,15 +249,16 @@ class TokenPolicy(TensorDictModuleBase):
         ended = torch.zeros(B, dtype=torch.bool, device=device)
         x = self.embed.weight[self.bos].expand(B, 1, d) + self.pos[:1]  # [B, 1, d]
         cache = x.new_empty(len(self.blocks), 2, B, h, k, d // h) if use_cache else None
+        weights = [block.step_weights() for block in self.blocks] if use_cache else None
         for i in range(k):
             if use_cache:
                 for j, block in enumerate(self.blocks):
-                    x = block.step(x, mk[j], mv[j], cache[j], i)
+                    x = block.step(x, cache[j], i, (mk[j], mv[j]), weights[j])
             else:
                 prefix = torch.cat([torch.full((B, 1), self.bos, device=device), ids[:, :i].clamp_min(0)], dim=1)
                 x = self.embed(prefix) + self.pos[: i + 1]  # [B, i + 1, d]
                 for j, block in enumerate(self.blocks):
-                    x = block(x, mk[j], mv[j], self.causal[: i + 1, : i + 1])
+                    x = block(x, mask=self.causal[: i + 1, : i + 1], context_kv=(mk[j], mv[j]))
             tok, logp = self._pick(self._logits(x[:, -1]), greedy)
             ids[:, i] = torch.where(ended, PAD, tok)
             logps[:, i] = torch.where(ended, 0.0, logp)

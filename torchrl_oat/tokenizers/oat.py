@@ -50,7 +50,7 @@ from torch import nn
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import ChunkTokenizer
 from torchrl_oat.tokenizers.fsq import FSQ
-from torchrl_oat.tokenizers.layers import Block, ChunkDecoder, additive, ff_width, sincos
+from torchrl_oat.transformer import Block, ChunkDecoder, additive, ff_width, sincos
 
 NESTED_MODES = ("pow2", "uniform")
 NESTED_LOSSES = ("one", "full+one", "all")
@@ -108,7 +108,7 @@ class OATTokenizer(ChunkTokenizer):
         encoder_depth: encoder layers (2).
         decoder_depth: decoder layers (4).
         heads: attention heads (4).
-        dropout: dropout rate (the paper: 0.1; 0 by default here, see :mod:`~torchrl_oat.tokenizers.layers`).
+        dropout: dropout rate (the paper: 0.1; 0 by default here, see :mod:`~torchrl_oat.transformer`).
         nested_dropout: train with nested dropout (OAT) or without (OAT×).
         nested_mode: ``"pow2"`` or ``"uniform"``: the prefix lengths nested dropout draws from.
         nested_power: ``P(k) ∝ k ** nested_power`` over those lengths.
