@@ -60,7 +60,7 @@ def main(args: Args) -> None:
                     evaluate=evaluate, eval_every=args.eval_every)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"tokenizer": args.tokenizer, "steps": steps, "curve": curve}, indent=2))
+    report.write_json(out, {"tokenizer": args.tokenizer, "steps": steps, "curve": curve})
     fig, ax = plt.subplots(figsize=(5, 3.5))
     for k in curve[-1]["mse_by_prefix"]:
         ax.plot([c["train_seconds"] / 60 for c in curve], [c["mse_by_prefix"][k] for c in curve], marker="o",

@@ -9,7 +9,6 @@ prefix-decodable tokenizers; report the replay success beside that of the raw ac
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +16,7 @@ from pathlib import Path
 import tyro
 from tqdm.auto import tqdm
 
+from torchrl_oat import report
 from torchrl_oat.demos import load_demos
 from torchrl_oat.metrics import prefix_lengths_for
 from torchrl_oat.replay import replay_success
@@ -52,7 +52,7 @@ def main(args: Args) -> None:
     for name, success in rows.items():
         print(f"| {name} | {success:.3f} |")
     if args.out:
-        Path(args.out).write_text(json.dumps({"episodes": episodes, "success": rows}, indent=2))
+        report.write_json(args.out, {"episodes": episodes, "success": rows})
 
 
 if __name__ == "__main__":

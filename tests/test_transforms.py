@@ -226,3 +226,17 @@ def test_execute_chunk_rejects_an_unknown_reward():
 
     with pytest.raises(ValueError, match="reward must be one of"):
         ExecuteChunk(8, 4, num_exec=4, reward="dense")
+
+
+def test_oat_tokenize_declares_its_output_spec():
+    from torchrl.data import Bounded, Composite, Unbounded
+
+    from torchrl_oat.transforms import OATTokenize
+
+    tok = BinTokenizer(ActionNormalizer(-torch.ones(2), torch.ones(2)), horizon=4)
+    spec = Composite({("vla_action", "chunk"): Unbounded((3, 4, 2))}, shape=(3,))
+    out = OATTokenize(tok).transform_observation_spec(spec)
+    ids = out["vla_action", "tokens"]
+    assert isinstance(ids, Bounded) and ids.shape == (3, tok.num_tokens) and ids.dtype == torch.long
+    assert ids.is_in(tok.encode(torch.zeros(3, 4, 2)))
+    assert not ids.is_in(torch.full((3, tok.num_tokens), tok.vocab_size))

@@ -35,7 +35,7 @@ def read_payload(path: str | os.PathLike, file_format: str, what: str) -> dict:
     """Load a dict written by :func:`write_atomic` whose ``"format"`` is ``file_format``; anything else raises
     ``ValueError`` naming the file as not a (readable) ``what``."""
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
+        payload = torch.load(path, map_location="cpu", weights_only=True)  # tensors, numbers, strings only
     except FileNotFoundError:
         raise
     except Exception as err:  # noqa: BLE001 - any unpickling failure means a corrupted file

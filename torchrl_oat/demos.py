@@ -195,7 +195,7 @@ def generate_demos(
     for index, task in enumerate(tqdm(task_list, desc="tasks", disable=not progress)):
         shard = partial / "shards" / f"{index:03d}_{task}.pt"
         if shard.exists():  # finished by an earlier, interrupted run
-            traj, stats[task] = torch.load(shard, weights_only=False)
+            traj, stats[task] = torch.load(shard, weights_only=False)  # a TensorDict: not a weights-only payload
         else:
             traj, stats[task] = _rollout_task(suite, task, index, task_list, episodes=episodes, seed=seed,
                                               max_steps=max_steps, success_hold=success_hold,

@@ -143,7 +143,7 @@ def fit(
     step, elapsed = 0, 0.0
     path = Path(checkpoint) if checkpoint is not None else None
     if resume and path is not None and path.exists():
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=True)
         if state["config"] != asdict(cfg):
             raise ValueError(f"{path} was written with another training config; remove it or match the config")
         model.load_state_dict(state["model"])

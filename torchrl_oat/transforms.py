@@ -34,7 +34,7 @@ import os
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import MultiAction, Transform
 
 from torchrl_oat import keys
@@ -76,6 +76,16 @@ class OATTokenize(Transform):
         return tensordict
 
     forward = _call
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        """On an env whose observations hold the chunk, declare the ids ``[*B, K]`` (long; ``PAD`` allowed
+        after a variable-length sequence's end)."""
+        if self.in_keys[0] in observation_spec.keys(True):
+            shape = observation_spec[self.in_keys[0]].shape[:-2] + (self.tokenizer.num_tokens,)
+            low = keys.PAD if self.tokenizer.variable_length else 0
+            observation_spec[self.out_keys[0]] = Bounded(low, self.tokenizer.vocab_size - 1, shape=shape,
+                                                         dtype=torch.long, device=observation_spec.device)
+        return observation_spec
 
 
 class ExecuteChunk(MultiAction):

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
@@ -163,18 +164,13 @@ def _wrap(angle: float, period: float = 2 * np.pi) -> float:
 
 
 def _axis_angle(rot: np.ndarray) -> np.ndarray:
-    """Rotation matrix → axis-angle vector."""
-    cos = np.clip((np.trace(rot) - 1.0) / 2.0, -1.0, 1.0)
-    angle = np.arccos(cos)
-    if angle < 1e-6:
-        return np.zeros(3)
-    axis = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
-    return axis / (2.0 * np.sin(angle)) * angle
+    """Rotation matrix → axis-angle (rotation) vector."""
+    return Rotation.from_matrix(rot).as_rotvec()
 
 
 def _rot_z(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    """The rotation by ``angle`` about z, as a matrix."""
+    return Rotation.from_euler("z", angle).as_matrix()
 
 
 def _once(fn: Scalar) -> Scalar:
