@@ -24,6 +24,7 @@ from torchrl.record.loggers import get_logger
 from torchrl_oat import report
 from torchrl_oat.agent import TokenAgent, load_agent
 from torchrl_oat.demos import package_versions
+from torchrl_oat.device import resolve_device
 from torchrl_oat.envs import resolve_tasks
 from torchrl_oat.evaluation import evaluate_policy
 from torchrl_oat.policy import TokenPolicy
@@ -74,6 +75,8 @@ class Args:
     """Seeds the training episodes and the updates (the evaluation episodes follow the agent's bc_oat seed)."""
     num_envs_eval: int | None = None
     """Envs stepped together in the evaluations (default: the agent's bc_oat setting, else 8)."""
+    device: str = "cpu"
+    """Where the policy acts and learns: cpu or cuda[:N] (the envs and the decoding step on the CPU)."""
     logger: str = "csv"
     """TorchRL logger: csv, tensorboard or wandb (the latter two if installed)."""
     resume: bool = False
@@ -85,13 +88,13 @@ class Args:
 def main(args: Args) -> dict:
     start = time.perf_counter()
     try:
-        agent = load_agent(args.checkpoint)
+        agent, device = load_agent(args.checkpoint), resolve_device(args.device)
     except (ValueError, FileNotFoundError) as err:
-        raise SystemExit(f"--checkpoint: {err}") from None
+        raise SystemExit(f"--checkpoint / --device: {err}") from None
     if not isinstance(agent, TokenAgent):
         raise SystemExit(f"--checkpoint {args.checkpoint}: a continuous ChunkAgent; RL here acts in token space")
     run = Path(args.checkpoint).parent if Path(args.checkpoint).is_file() else Path(args.checkpoint)
-    tok, policy, bc = agent.tokenizer, agent.policy, agent.meta
+    tok, policy, bc = agent.tokenizer, agent.policy.to(device), agent.meta
     eval_seed, eval_envs = bc.get("seed", 0), args.num_envs_eval or bc.get("num_envs", 8)
     task_set = agent.tasks
     tasks = task_set if args.tasks is None else resolve_tasks(agent.suite, args.tasks)
@@ -124,7 +127,7 @@ def main(args: Args) -> dict:
     print(f"before: success {before['success']:.3f} on {before['episodes']} episodes")
     policy_path = out / "policy.pt"
     if policy_path.exists():
-        policy, record = TokenPolicy.load(policy_path), json.loads((out / "record.json").read_text())
+        policy, record = TokenPolicy.load(policy_path).to(device), json.loads((out / "record.json").read_text())
     else:
         record = finetune(policy, tok, agent.suite, tasks, cfg, seed=args.seed, checkpoint=out / "rl.ckpt",
                           resume=args.resume, logger=logger, eval_every=args.eval_every, task_set=task_set,

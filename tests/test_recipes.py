@@ -143,7 +143,8 @@ def test_rl_finetune_quick(bc_quick_run, tmp_path):
 
 
 @pytest.mark.parametrize(("flags", "message"), [(["--algo", "sac"], "algo must be one of"),
-                                               (["--checkpoint", "/nonexistent"], "No such file")])
+                                               (["--checkpoint", "/nonexistent"], "No such file"),
+                                               (["--device", "tpu"], "not a torch device name")])
 def test_rl_finetune_rejects_bad_flags(bc_quick_run, tmp_path, flags, message):
     args = ["--checkpoint", str(bc_quick_run[0]), "--out", str(tmp_path), *flags]
     proc = subprocess.run([sys.executable, "recipes/rl_finetune.py", *args], cwd=ROOT, capture_output=True,
@@ -159,7 +160,7 @@ def test_bc_oat_quick_continuous_baseline(tmp_path):
 
 
 @pytest.mark.parametrize(("flags", "message"), [(["--tokenizer", "vq"], "--tokenizer must be one of"),
-                                               (["--device", "cuda"], "cpu only"),
+                                               (["--device", "tpu"], "not a torch device name"),
                                                (["--objective", "paper"], "--objective must be default or"),
                                                (["--tokenizer", "oatx", "--objective", "reference"],
                                                 "applies to --tokenizer oat")])

@@ -57,6 +57,7 @@ from tqdm.auto import tqdm
 from torchrl_oat import keys
 from torchrl_oat.checkpoint import read_payload, write_atomic
 from torchrl_oat.critic import make_critic
+from torchrl_oat.device import module_device
 from torchrl_oat.envs import episode_seed, resolve_tasks
 from torchrl_oat.evaluation import make_eval_env
 from torchrl_oat.objectives import TokenPPOLoss
@@ -211,8 +212,9 @@ def finetune(
         raise ValueError(f"num_tokens={k}: the policy writes 1..{policy.num_tokens} ids and {tokenizer.kind} "
                          f"decodes {'any prefix' if tokenizer.prefix_decodable else f'exactly {tokenizer.num_tokens}'}")
     policy.eval()  # no dropout: the recorded log-probs are the ones get_dist recomputes
+    device = module_device(policy)  # the policy acts and learns there; the envs (and decoding) stay on the CPU
     reference = copy.deepcopy(policy).requires_grad_(False) if cfg.kl_coef > 0 else None
-    critic = make_critic(policy, width=policy.config["width"]) if cfg.algo == "ppo" else None
+    critic = make_critic(policy, width=policy.config["width"]).to(device) if cfg.algo == "ppo" else None
     loss = TokenPPOLoss(policy, critic, reference=reference, kl_coef=cfg.kl_coef,
                         clip_epsilon=(cfg.clip_low, cfg.clip_high), entropy_bonus=cfg.entropy_coef > 0,
                         entropy_coeff=cfg.entropy_coef, normalize_advantage=critic is not None)
@@ -241,17 +243,20 @@ def finetune(
     if cfg.algo == "grpo":
         advantage = MCAdvantage(cfg.group_size, prompt_key=GROUP_KEY, trajectory_return="sum",
                                 keep_return_bounds=(0.0, 1.0) if cfg.reward == "success" else None)
-    env = rollout_env(policy, tokenizer, suite, task_list, cfg, seed=seed, start=record["iteration"],
+    env_tokenizer = tokenizer if module_device(tokenizer).type == "cpu" else copy.deepcopy(tokenizer).cpu()
+    env = rollout_env(policy, env_tokenizer, suite, task_list, cfg, seed=seed, start=record["iteration"],
                       task_set=task_set)
     collector = Collector(env, policy.with_prefix(k), frames_per_batch=cfg.num_envs, total_frames=-1,
                           trajs_per_batch=cfg.trajs_per_iter, traj_format="cat",
-                          exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
+                          exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False,
+                          policy_device=device, env_device="cpu", storing_device="cpu")
     bar = tqdm(total=cfg.iterations, initial=record["iteration"], desc=f"rl {cfg.algo} k={k}",
                disable=not cfg.progress)
     tick = time.perf_counter()
     try:
         for batch in collector:
             stats = trajectory_stats(batch)
+            batch = batch.to(device)
             data = _advantages(batch, advantage, loss)
             figures = ppo_update(loss, optimizer, data, cfg) if data is not None else {}
             record["iteration"] += 1
