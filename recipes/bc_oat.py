@@ -33,7 +33,8 @@ from torchrl_oat.evaluation import evaluate_policy, latency_by_prefix
 from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.tokenizer_training import train_config, train_tokenizer
 from torchrl_oat.tokenizers import load_tokenizer
-from torchrl_oat.tokenizers.factory import KINDS, OAT_REFERENCE
+from torchrl_oat.tokenizers.factory import KINDS
+from torchrl_oat.tokenizers.oat import OAT_REFERENCE
 from torchrl_oat.training import TrainConfig
 from torchrl_oat.windows import DemoWindows
 
@@ -134,12 +135,11 @@ def main(args: Args) -> dict:
             tok = load_tokenizer(tok_path)
             tok = tok.to(device) if tok.learned else tok
         else:
-            reference = OAT_REFERENCE if args.objective == "reference" else {"model": {}, "train": {}}
-            overrides = {"bf16": args.bf16, **reference["train"]} | (
-                {"steps": args.tokenizer_steps} if args.tokenizer_steps else {})
+            reference = OAT_REFERENCE if args.objective == "reference" else {}
+            overrides = {"bf16": args.bf16} | ({"steps": args.tokenizer_steps} if args.tokenizer_steps else {})
             model = ({"width": 32, "encoder_depth": 1, "decoder_depth": 1} if args.tokenizer in ("oat", "oatx")
                      else {"width": 32}) if args.quick and args.tokenizer in ("oat", "oatx", "quest") else {}
-            model |= reference["model"]
+            model |= reference  # OATConfig fields
             tick = time.perf_counter()
             tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
                                   checkpoint=out / "tokenizer.ckpt", resume=args.resume, logger=logger,

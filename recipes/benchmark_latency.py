@@ -20,7 +20,6 @@ import tyro
 from tensordict import TensorDict
 
 from torchrl_oat import keys, report
-from torchrl_oat.bc import POLICY_DEFAULTS
 from torchrl_oat.evaluation import latency_by_prefix
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.policy import TokenPolicy
@@ -56,7 +55,7 @@ def load_or_build(run: str | None, kind: str, args: Args):
     norm = ActionNormalizer(-torch.ones(args.action_dim), torch.ones(args.action_dim))
     tok = build_tokenizer(kind, norm, 32).eval()
     policy = TokenPolicy(obs_dim=args.obs_dim, num_tasks=args.num_tasks, vocab_size=tok.vocab_size,
-                         num_tokens=tok.num_tokens, **POLICY_DEFAULTS).eval()
+                         num_tokens=tok.num_tokens).eval()  # TokenPolicyConfig's defaults
     return policy, tok
 
 

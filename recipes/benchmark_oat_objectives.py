@@ -31,7 +31,8 @@ from torchrl_oat import keys, metrics, report
 from torchrl_oat.demos import generate_demos, load_demos
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizer_training import BATCH_SIZE, train_config, train_tokenizer
-from torchrl_oat.tokenizers.factory import OAT_REFERENCE, build_tokenizer
+from torchrl_oat.tokenizers.factory import build_tokenizer
+from torchrl_oat.tokenizers.oat import OAT_REFERENCE
 from torchrl_oat.training import TrainConfig
 from torchrl_oat.windows import DemoWindows
 
@@ -62,7 +63,7 @@ def parse_variant(spec: str) -> tuple[str, dict, dict]:
     """``name:field=value,...`` → (name, tokenizer overrides, training overrides)."""
     name, _, body = spec.partition(":")
     if name == "reference" and not body:
-        return name, dict(OAT_REFERENCE["model"]), dict(OAT_REFERENCE["train"])
+        return name, dict(OAT_REFERENCE), {}
     model, train = {}, {}
     for item in filter(None, body.split(",")):
         key, eq, raw = item.partition("=")

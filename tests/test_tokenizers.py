@@ -452,3 +452,28 @@ def test_attention_slot_masking_decodes_a_prefix_from_its_slots_alone():
     assert torch.isfinite(tok.decode(ids[:, :1])).all()
     with pytest.raises(ValueError, match="slot_masking"):
         make("oat", slot_masking="zeros")
+
+
+def test_configs_are_dataclasses_whose_defaults_are_the_cpu_defaults(tmp_path):
+    from dataclasses import asdict
+
+    from torchrl_oat.policy import TokenPolicy, TokenPolicyConfig
+    from torchrl_oat.tokenizers.oat import OAT_REFERENCE, OATConfig
+
+    norm = ActionNormalizer(-torch.ones(4), torch.ones(4))
+    tok = OATTokenizer(norm, 32, OATConfig(width=64), heads=2)
+    assert tok.config == asdict(OATConfig(width=64, heads=2)) and OATConfig().width == 128
+    tok.save(tmp_path / "t.pt")
+    assert load_tokenizer(tmp_path / "t.pt").config == tok.config  # the config round-trips with the weights
+    assert OATxTokenizer(norm, 32, width=32).config["nested_dropout"] is False
+    assert OATConfig(**OAT_REFERENCE).nested_warmup == 0.0
+    with pytest.raises(ValueError, match="has no config field 'depth'"):
+        OATTokenizer(norm, 32, depth=3)
+    with pytest.raises(ValueError, match="nested_loss must be one of"):
+        OATConfig(nested_loss="both")
+    with pytest.raises(ValueError, match="takes a OATConfig"):
+        OATTokenizer(norm, 32, TokenPolicyConfig())
+    policy = TokenPolicy(obs_dim=3, num_tasks=1, vocab_size=10, num_tokens=4, config=TokenPolicyConfig(width=32))
+    assert policy.config["width"] == 32 and policy.config["depth"] == TokenPolicyConfig().depth
+    policy.save(tmp_path / "p.pt")
+    assert TokenPolicy.load(tmp_path / "p.pt").config == policy.config

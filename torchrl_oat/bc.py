@@ -35,15 +35,12 @@ from torchrl_oat.chunk_policy import NORMALIZED_CHUNK_KEY, ChunkPolicy
 from torchrl_oat.device import module_device, resolve_device
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.objectives import TokenBCLoss
-from torchrl_oat.policy import TokenPolicy
+from torchrl_oat.policy import TokenPolicy, TokenPolicyConfig
 from torchrl_oat.tokenizers.base import ChunkTokenizer
 from torchrl_oat.training import TrainConfig, ema_model, fit
 from torchrl_oat.transforms import OATTokenize
 from torchrl_oat.windows import DemoWindows, sample_buffer
 
-POLICY_DEFAULTS: dict[str, Any] = {"width": 128, "depth": 4, "heads": 4}
-"""The paper's policy shape (4 layers, 4 heads, tied head) at width 128: a decision at batch 1 is latency-bound
-by per-op overhead and by weights leaving the cache (width 256 fp32 GEMVs stream 14 MB per token here)."""
 TRAIN_DEFAULTS: dict[str, Any] = {"steps": 1500, "lr": 1e-3, "warmup": 100, "weight_decay": 1e-4}
 BATCH_SIZE = 256
 ENCODE_BATCH = 4096
@@ -57,11 +54,11 @@ def build_policy(windows: DemoWindows, tokenizer: ChunkTokenizer | None, **overr
     sizes = {"obs_dim": obs.shape[-1], "num_tasks": windows.train[keys.TASK].shape[-1], "obs_horizon": obs.shape[1],
              "obs_normalizer": obs_normalizer}
     if tokenizer is None:
-        width = overrides.get("width", POLICY_DEFAULTS["width"])
+        width = overrides.get("width", TokenPolicyConfig().width)  # the same backbone width as a token policy
         return ChunkPolicy(**sizes, action_normalizer=ActionNormalizer.fit(windows.train_actions),
                            horizon=windows.horizon, width=width)
     return TokenPolicy(**sizes, vocab_size=tokenizer.vocab_size, num_tokens=tokenizer.num_tokens,
-                       variable_length=tokenizer.variable_length, **{**POLICY_DEFAULTS, **overrides})
+                       variable_length=tokenizer.variable_length, **overrides)
 
 
 def bc_data(windows: DemoWindows, tokenizer: ChunkTokenizer | None, split: str = "train", *,

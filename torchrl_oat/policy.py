@@ -32,6 +32,7 @@ Examples:
 from __future__ import annotations
 
 import os
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
@@ -42,6 +43,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from torchrl_oat import keys
 from torchrl_oat.checkpoint import load_module, save_module
+from torchrl_oat.config import make_config
 from torchrl_oat.keys import PAD
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.transformer import Block, additive, causal_mask, ff_width
@@ -104,6 +106,32 @@ class TokenDist(torch.distributions.Categorical):
         return lp.masked_fill(after_end(pad), 0.0)
 
 
+@dataclass(frozen=True)
+class TokenPolicyConfig:
+    """The token policy's hyper-parameters; the defaults are the CPU defaults the recipes use: the paper's shape
+    (4 layers, 4 heads, a tied head) at width 128, because a decision at batch 1 is latency-bound by per-op
+    overhead and by weights leaving the cache (width 256 fp32 GEMVs stream 14 MB per token on a 2-core CPU)."""
+
+    width: int = 128
+    """Decoder width ``d``."""
+    depth: int = 4
+    """Decoder layers."""
+    heads: int = 4
+    """Attention heads."""
+    dropout: float = 0.0
+    """Residual dropout in training (one draw per token row)."""
+    temperature: float = 1.0
+    """Sampling temperature."""
+    top_k: int = 10
+    """Sample among the ``top_k`` best ids (0: the whole vocabulary)."""
+
+    def __post_init__(self):
+        if self.temperature <= 0:
+            raise ValueError(f"temperature must be > 0, got {self.temperature}")
+        if self.width % self.heads:
+            raise ValueError(f"width {self.width} is not divisible by {self.heads} heads")
+
+
 class TokenPolicy(TensorDictModuleBase):
     """Observation history → action-token ids, sampled autoregressively with a KV cache.
 
@@ -115,9 +143,9 @@ class TokenPolicy(TensorDictModuleBase):
         variable_length: the tokenizer's sequences end early (FAST): add ``EOS``, write ``PAD`` after it.
         obs_horizon: ``To``.
         obs_normalizer: min/max statistics of the observations (default: identity on [-1, 1]).
-        width, depth, heads: decoder size (``d``, layers, attention heads).
-        dropout: residual dropout in training (one draw per token row).
-        temperature, top_k: sampling options (top_k 0 = the whole vocabulary).
+        config: a :class:`TokenPolicyConfig` (default: the CPU defaults).
+        **fields: its fields to override (``width``, ``depth``, ``heads``, ``dropout``, ``temperature``,
+            ``top_k``).
 
     Shape:
         - in: ``observation_history [*B, To, O]``, ``task [*B, T]``.
@@ -127,15 +155,15 @@ class TokenPolicy(TensorDictModuleBase):
 
     def __init__(self, obs_dim: int, num_tasks: int, vocab_size: int, num_tokens: int, *,
                  variable_length: bool = False, obs_horizon: int = 2, obs_normalizer: ActionNormalizer | None = None,
-                 width: int = 256, depth: int = 4, heads: int = 4, dropout: float = 0.0, temperature: float = 1.0,
-                 top_k: int = 10):
+                 config: TokenPolicyConfig | None = None, **fields):
         super().__init__()
-        if temperature <= 0:
-            raise ValueError(f"temperature must be > 0, got {temperature}")
+        cfg = make_config(TokenPolicyConfig, config, fields, "TokenPolicy")
+        width, depth, heads, dropout, temperature, top_k = (cfg.width, cfg.depth, cfg.heads, cfg.dropout,
+                                                            cfg.temperature, cfg.top_k)
         self.config = {"obs_dim": obs_dim, "num_tasks": num_tasks, "vocab_size": vocab_size,
                        "num_tokens": num_tokens, "variable_length": variable_length, "obs_horizon": obs_horizon,
-                       "width": width, "depth": depth, "heads": heads, "dropout": dropout, "temperature": temperature,
-                       "top_k": top_k}
+                       **asdict(cfg)}
+        """The sizes and :class:`TokenPolicyConfig`'s fields (saved with the weights)."""
         self.in_keys = [keys.OBS_HISTORY, keys.TASK]
         self.out_keys = [keys.ACTION_TOKENS_KEY, TOKEN_LOG_PROB_KEY, LOG_PROB_KEY]
         self.num_tokens, self.obs_horizon, self.temperature, self.top_k = num_tokens, obs_horizon, temperature, top_k

@@ -16,11 +16,26 @@ Examples:
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
+
 import torch
 from torchrl.data.vla import UniformActionTokenizer
 
+from torchrl_oat.config import make_config
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import ChunkTokenizer
+
+
+@dataclass(frozen=True)
+class BinConfig:
+    """Bin's one hyper-parameter."""
+
+    num_bins: int = 256
+    """Uniform bins per action dimension over the normalised [-1, 1]."""
+
+    def __post_init__(self):
+        if self.num_bins < 2:
+            raise ValueError(f"num_bins must be >= 2, got {self.num_bins}")
 
 
 class BinTokenizer(ChunkTokenizer):
@@ -29,14 +44,15 @@ class BinTokenizer(ChunkTokenizer):
     Args:
         normalizer: the action normaliser.
         horizon: ``H``.
-        num_bins: bins per dimension (256).
+        config: a :class:`BinConfig`; **fields: its fields to override (``num_bins=256``).
     """
 
     kind = "bin"
 
-    def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, *, num_bins: int = 256):
-        super().__init__(normalizer, horizon, {"num_bins": num_bins})
-        self.bins = UniformActionTokenizer(num_bins, low=-1.0, high=1.0, action_dim=normalizer.action_dim)
+    def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, config: BinConfig | None = None, **fields):
+        cfg = make_config(BinConfig, config, fields, "BinTokenizer")
+        super().__init__(normalizer, horizon, asdict(cfg))
+        self.bins = UniformActionTokenizer(cfg.num_bins, low=-1.0, high=1.0, action_dim=normalizer.action_dim)
 
     @property
     def num_tokens(self) -> int:

@@ -12,9 +12,7 @@ zero raw actions (the robot holds still, as the paper's robot does) and ``failur
 
 Examples:
     >>> import torch
-    >>> from torchrl_oat.keys import PAD
-from torchrl_oat.keys import PAD
-from torchrl_oat.normalize import ActionNormalizer
+    >>> from torchrl_oat.normalize import ActionNormalizer
     >>> g = torch.Generator().manual_seed(0)
     >>> chunks = torch.cumsum(torch.randn(200, 8, 2, generator=g) * 0.05, dim=1).clamp(-1, 1)
     >>> tok = FASTTokenizer(ActionNormalizer(-torch.ones(2), torch.ones(2)), horizon=8).fit(chunks)
@@ -28,15 +26,36 @@ from torchrl_oat.normalize import ActionNormalizer
 from __future__ import annotations
 
 import math
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 from scipy.fft import dct, idct
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 
+from torchrl_oat.config import make_config
 from torchrl_oat.keys import PAD
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import ChunkTokenizer
+
+
+@dataclass(frozen=True)
+class FASTConfig:
+    """FAST's hyper-parameters."""
+
+    scale: float = 10.0
+    """DCT coefficient scale before rounding."""
+    bpe_vocab: int = 1024
+    """BPE vocabulary size."""
+    min_frequency: int = 2
+    """BPE merge minimum frequency."""
+    strict: bool = False
+    """Raise on an undecodable sequence instead of returning zeros (also settable on the tokenizer)."""
+
+    def __post_init__(self):
+        if self.scale <= 0 or self.bpe_vocab < 2:
+            raise ValueError(f"scale must be > 0 and bpe_vocab >= 2, got {self.scale}, {self.bpe_vocab}")
+
 
 ALPHABET = 256
 """Characters ``0..255`` carry coefficient values; a decoded character beyond is a failure."""
@@ -48,10 +67,8 @@ class FASTTokenizer(ChunkTokenizer):
     Args:
         normalizer: the action normaliser.
         horizon: ``H``.
-        scale: DCT coefficient scale before rounding (10).
-        bpe_vocab: BPE vocabulary size (1024).
-        min_frequency: BPE merge minimum frequency (2).
-        strict: raise on an undecodable sequence instead of returning zeros (not saved; settable).
+        config: a :class:`FASTConfig` (default: the defaults below).
+        **fields: :class:`FASTConfig` fields to override.
 
     Attributes:
         failures: how many sequences failed to decode since construction (or the last reset to 0).
@@ -61,11 +78,11 @@ class FASTTokenizer(ChunkTokenizer):
     kind = "fast"
     variable_length = True
 
-    def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, *, scale: float = 10.0,
-                 bpe_vocab: int = 1024, min_frequency: int = 2, strict: bool = False):
-        super().__init__(normalizer, horizon, {"scale": scale, "bpe_vocab": bpe_vocab,
-                                               "min_frequency": min_frequency})
-        self.scale, self.bpe_vocab, self.min_frequency, self.strict = scale, bpe_vocab, min_frequency, strict
+    def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, config: FASTConfig | None = None, **fields):
+        cfg = make_config(FASTConfig, config, fields, "FASTTokenizer")
+        super().__init__(normalizer, horizon, asdict(cfg))
+        self.scale, self.bpe_vocab, self.min_frequency, self.strict = (cfg.scale, cfg.bpe_vocab, cfg.min_frequency,
+                                                                       cfg.strict)
         self.failures = 0
         self.last_failed = torch.zeros(0, dtype=torch.bool)
         self._bpe: Tokenizer | None = None

@@ -41,12 +41,13 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from torchrl_oat.config import make_config
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import ChunkTokenizer
 from torchrl_oat.tokenizers.fsq import FSQ
@@ -96,26 +97,76 @@ def prefix_probabilities(lengths: torch.Tensor, power: float) -> torch.Tensor:
     return (weights / weights.sum()).float()
 
 
+@dataclass(frozen=True)
+class OATConfig:
+    """OAT's hyper-parameters. The defaults are the CPU defaults the recipes use; the paper's architecture is
+    the same except ``width=256`` and ``dropout=0.1``, and its objective is :data:`OAT_REFERENCE` (no warm-up)."""
+
+    num_tokens: int = 8
+    """``K`` registers."""
+    levels: tuple[int, ...] = (8, 5, 5, 5)
+    """FSQ levels (1000 codes, ``C = 4``)."""
+    width: int = 128
+    """Model width ``d`` (the paper: 256; 128 trains furthest in a few CPU minutes)."""
+    encoder_depth: int = 2
+    """Encoder layers."""
+    decoder_depth: int = 4
+    """Decoder layers."""
+    heads: int = 4
+    """Attention heads."""
+    dropout: float = 0.0
+    """Dropout rate (the paper: 0.1; see :mod:`~torchrl_oat.transformer` for its CPU cost)."""
+    nested_dropout: bool = True
+    """Train with nested dropout (OAT) or without (OAT×)."""
+    nested_mode: str = "pow2"
+    """``"pow2"`` or ``"uniform"``: the prefix lengths nested dropout draws from."""
+    nested_power: float = 0.0
+    """``P(k) ∝ k ** nested_power`` over those lengths."""
+    nested_loss: str = "one"
+    """``"one"``, ``"full+one"`` or ``"all"`` prefixes decoded per sample (see the module)."""
+    nested_encoder_grad: float = 1.0
+    """Gradient factor of the shorter-prefix reconstructions into the encoder."""
+    slot_masking: str = "token"
+    """``"token"`` or ``"attention"`` (see the module)."""
+    nested_warmup: float = 1 / 3
+    """Share of the training run (in [0, 1)) trained as OAT× before nested dropout switches on (the reference:
+    0). Over three seeds at the CPU budget, 1/3 gives a ~12% lower k = 8 MSE than 0, and a 10-20% higher k = 1
+    and 2 MSE (docs/tokenizers.md)."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "levels", tuple(self.levels))
+        if self.num_tokens < 1:
+            raise ValueError(f"num_tokens must be >= 1, got {self.num_tokens}")
+        if self.encoder_depth < 1 or self.decoder_depth < 1:
+            raise ValueError(f"encoder_depth and decoder_depth must be >= 1, got {self.encoder_depth}, "
+                             f"{self.decoder_depth}")
+        if self.nested_mode not in NESTED_MODES:
+            raise ValueError(f"nested_mode must be one of {NESTED_MODES}, got {self.nested_mode!r}")
+        if self.nested_loss not in NESTED_LOSSES:
+            raise ValueError(f"nested_loss must be one of {NESTED_LOSSES}, got {self.nested_loss!r}")
+        if not 0.0 <= self.nested_warmup < 1.0:
+            raise ValueError(f"nested_warmup must lie in [0, 1) (a share of the training run), "
+                             f"got {self.nested_warmup}")
+        if not 0.0 <= self.nested_encoder_grad <= 1.0:
+            raise ValueError(f"nested_encoder_grad must lie in [0, 1], got {self.nested_encoder_grad}")
+        if self.slot_masking not in SLOT_MASKINGS:
+            raise ValueError(f"slot_masking must be one of {SLOT_MASKINGS}, got {self.slot_masking!r}")
+
+
+OAT_REFERENCE: dict[str, object] = {"nested_mode": "pow2", "nested_power": 0.0, "nested_loss": "one",
+                                    "nested_encoder_grad": 1.0, "slot_masking": "token", "nested_warmup": 0.0}
+"""The OAT reference's nested-dropout objective (one prefix per sample, k uniform over {1, 2, 4, 8}, from the
+first step), kept by name so the paper's setting stays reproducible: ``OATConfig(**OAT_REFERENCE)``."""
+
+
 class OATTokenizer(ChunkTokenizer):
     """The OAT tokenizer (``kind="oat"``); ``nested_dropout=False`` gives OAT× (``kind="oatx"``).
 
     Args:
         normalizer: the action normaliser (``D = normalizer.action_dim``).
         horizon: ``H`` (32 in the paper).
-        num_tokens: ``K`` registers (8).
-        levels: FSQ levels (``[8, 5, 5, 5]``: 1000 codes, ``C = 4``).
-        width: model width ``d`` (256 in the paper).
-        encoder_depth: encoder layers (2).
-        decoder_depth: decoder layers (4).
-        heads: attention heads (4).
-        dropout: dropout rate (the paper: 0.1; 0 by default here, see :mod:`~torchrl_oat.transformer`).
-        nested_dropout: train with nested dropout (OAT) or without (OAT×).
-        nested_mode: ``"pow2"`` or ``"uniform"``: the prefix lengths nested dropout draws from.
-        nested_power: ``P(k) ∝ k ** nested_power`` over those lengths.
-        nested_loss: ``"one"``, ``"full+one"`` or ``"all"`` prefixes decoded per sample (see the module).
-        nested_encoder_grad: gradient factor of the shorter-prefix reconstructions into the encoder.
-        slot_masking: ``"token"`` or ``"attention"`` (see the module).
-        nested_warmup: share of the training run (in [0, 1)) without nested dropout before it switches on.
+        config: an :class:`OATConfig` (default: the CPU defaults).
+        **fields: :class:`OATConfig` fields to override (``width=64``...).
 
     Shape:
         - ``encode``: ``[*B, H, D]`` → ``[*B, K]``; ``decode``: ``[*B, k]`` → ``[*B, H, D]``, 1 ≤ k ≤ K.
@@ -125,32 +176,13 @@ class OATTokenizer(ChunkTokenizer):
     prefix_decodable = True
     learned = True
 
-    def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, *, num_tokens: int = 8,
-                 levels: Sequence[int] = (8, 5, 5, 5), width: int = 256, encoder_depth: int = 2,
-                 decoder_depth: int = 4, heads: int = 4, dropout: float = 0.0, nested_dropout: bool = True,
-                 nested_mode: str = "pow2", nested_power: float = 0.0, nested_loss: str = "one",
-                 nested_encoder_grad: float = 1.0, slot_masking: str = "token", nested_warmup: float = 0.0):
-        config = dict(num_tokens=num_tokens, levels=list(levels), width=width, encoder_depth=encoder_depth,
-                      decoder_depth=decoder_depth, heads=heads, dropout=dropout, nested_dropout=nested_dropout,
-                      nested_mode=nested_mode, nested_power=nested_power, nested_loss=nested_loss,
-                      nested_encoder_grad=nested_encoder_grad, slot_masking=slot_masking,
-                      nested_warmup=nested_warmup)
-        super().__init__(normalizer, horizon, config)
-        if num_tokens < 1:
-            raise ValueError(f"num_tokens must be >= 1, got {num_tokens}")
-        if encoder_depth < 1 or decoder_depth < 1:
-            raise ValueError(f"encoder_depth and decoder_depth must be >= 1, got {encoder_depth}, {decoder_depth}")
-        if nested_loss not in NESTED_LOSSES:
-            raise ValueError(f"nested_loss must be one of {NESTED_LOSSES}, got {nested_loss!r}")
-        if not 0.0 <= nested_warmup < 1.0:
-            raise ValueError(f"nested_warmup must lie in [0, 1) (a share of the training run), got {nested_warmup}")
-        self.K, self.nested_dropout = num_tokens, nested_dropout
-        if not 0.0 <= nested_encoder_grad <= 1.0:
-            raise ValueError(f"nested_encoder_grad must lie in [0, 1], got {nested_encoder_grad}")
-        if slot_masking not in SLOT_MASKINGS:
-            raise ValueError(f"slot_masking must be one of {SLOT_MASKINGS}, got {slot_masking!r}")
-        self.nested_loss, self.nested_warmup, self.slot_masking = nested_loss, nested_warmup, slot_masking
-        self.nested_encoder_grad = nested_encoder_grad
+    def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, config: OATConfig | None = None, **fields):
+        cfg = make_config(OATConfig, config, fields, f"{type(self).__name__}")
+        super().__init__(normalizer, horizon, asdict(cfg))
+        num_tokens, levels, width, heads, dropout = cfg.num_tokens, cfg.levels, cfg.width, cfg.heads, cfg.dropout
+        self.K, self.nested_dropout = num_tokens, cfg.nested_dropout
+        self.nested_loss, self.nested_warmup, self.slot_masking = cfg.nested_loss, cfg.nested_warmup, cfg.slot_masking
+        self.nested_encoder_grad = cfg.nested_encoder_grad
         self.progress = 1.0  # share of the training run done; set by the fit loop (a custom loop may leave it)
         self.fsq = FSQ(levels)
         D, d, C = self.action_dim, width, self.fsq.dim
@@ -159,7 +191,7 @@ class OATTokenizer(ChunkTokenizer):
         self.registers = nn.Parameter(torch.randn(num_tokens, d) * 0.02)
         self.register_buffer("time_embed", sincos(horizon, d), persistent=False)  # [H, d]
         self.register_buffer("enc_mask", additive(register_mask(horizon, num_tokens)), persistent=False)
-        self.encoder = nn.ModuleList(Block(d, heads, ff_width(d), dropout) for _ in range(encoder_depth))
+        self.encoder = nn.ModuleList(Block(d, heads, ff_width(d), dropout) for _ in range(cfg.encoder_depth))
         self.enc_norm = nn.LayerNorm(d)
         self.to_latent = nn.Linear(d, C)
         nn.init.zeros_(self.to_latent.weight)
@@ -168,10 +200,10 @@ class OATTokenizer(ChunkTokenizer):
         self.latent_embed = nn.Linear(C, d)
         self.register_buffer("slot_embed", sincos(num_tokens, d), persistent=False)  # [K, d]
         self.mask_token = nn.Parameter(torch.randn(d) * 0.02)
-        lengths = prefix_lengths(num_tokens, nested_mode)
+        lengths = prefix_lengths(num_tokens, cfg.nested_mode)
         self.register_buffer("prefix_choices", lengths, persistent=False)
-        self.register_buffer("prefix_probs", prefix_probabilities(lengths, nested_power), persistent=False)
-        self.decoder = ChunkDecoder(horizon, D, d, decoder_depth, heads, ff_width(d), dropout)
+        self.register_buffer("prefix_probs", prefix_probabilities(lengths, cfg.nested_power), persistent=False)
+        self.decoder = ChunkDecoder(horizon, D, d, cfg.decoder_depth, heads, ff_width(d), dropout)
 
     @property
     def num_tokens(self) -> int:
@@ -259,6 +291,5 @@ class OATxTokenizer(OATTokenizer):
 
     kind = "oatx"
 
-    def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, **config):
-        config["nested_dropout"] = False
-        super().__init__(normalizer, horizon, **config)
+    def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, config: OATConfig | None = None, **fields):
+        super().__init__(normalizer, horizon, config, **{**fields, "nested_dropout": False})

@@ -16,12 +16,13 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from torchrl_oat.config import make_config
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import ChunkTokenizer
 from torchrl_oat.tokenizers.fsq import FSQ
@@ -45,30 +46,54 @@ class CausalConv(nn.Module):
         return F.mish(self.norm(self.conv(F.pad(x, (self.pad, 0)))))
 
 
+@dataclass(frozen=True)
+class QueSTConfig:
+    """QueST's hyper-parameters; the defaults are the CPU defaults the recipes use (QueST: ``width=256``)."""
+
+    levels: tuple[int, ...] = (8, 5, 5, 5)
+    """FSQ levels."""
+    width: int = 128
+    """Model width ``d``."""
+    kernels: tuple[int, ...] = (5, 3, 3)
+    """The causal conv stack's kernels ..."""
+    strides: tuple[int, ...] = (2, 2, 1)
+    """... and strides (``K = H / prod(strides)``)."""
+    encoder_depth: int = 2
+    """Encoder layers."""
+    decoder_depth: int = 4
+    """Decoder layers."""
+    heads: int = 4
+    """Attention heads."""
+    dropout: float = 0.0
+    """Dropout rate."""
+
+    def __post_init__(self):
+        for name in ("levels", "kernels", "strides"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        if len(self.kernels) != len(self.strides):
+            raise ValueError(f"kernels and strides differ in length: {list(self.kernels)}, {list(self.strides)}")
+
+
 class QueSTTokenizer(ChunkTokenizer):
     """QueST (``kind="quest"``).
 
     Args:
         normalizer: the action normaliser.
         horizon: ``H``.
-        levels: FSQ levels (``[8, 5, 5, 5]``).
-        width: model width ``d`` (256 in QueST).
-        kernels, strides: the causal conv stack (``K = H / prod(strides)``).
-        encoder_depth, decoder_depth, heads: transformer sizes (2, 4, 4).
-        dropout: dropout rate.
+        config: a :class:`QueSTConfig` (default: the CPU defaults).
+        **fields: :class:`QueSTConfig` fields to override.
     """
 
     kind = "quest"
     learned = True
 
-    def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, *, levels: Sequence[int] = (8, 5, 5, 5),
-                 width: int = 256, kernels: Sequence[int] = (5, 3, 3), strides: Sequence[int] = (2, 2, 1),
-                 encoder_depth: int = 2, decoder_depth: int = 4, heads: int = 4, dropout: float = 0.0):
-        config = dict(levels=list(levels), width=width, kernels=list(kernels), strides=list(strides),
-                      encoder_depth=encoder_depth, decoder_depth=decoder_depth, heads=heads, dropout=dropout)
-        super().__init__(normalizer, horizon, config)
-        if len(kernels) != len(strides):
-            raise ValueError(f"kernels and strides differ in length: {list(kernels)}, {list(strides)}")
+    def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, config: QueSTConfig | None = None,
+                 **fields):
+        cfg = make_config(QueSTConfig, config, fields, "QueSTTokenizer")
+        super().__init__(normalizer, horizon, asdict(cfg))
+        levels, width, kernels, strides, heads, dropout = (cfg.levels, cfg.width, cfg.kernels, cfg.strides,
+                                                           cfg.heads, cfg.dropout)
+        encoder_depth, decoder_depth = cfg.encoder_depth, cfg.decoder_depth
         length = horizon
         for s in strides:
             length = (length - 1) // s + 1
