@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from torch import nn
+
+from torchrl_oat.wrapper import Wrapper
 
 
 def resolve_device(name: str | torch.device) -> torch.device:
@@ -56,23 +57,11 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-class OnDevice(TensorDictModuleBase):
+class OnDevice(Wrapper):
     """Runs ``module`` on its own device for tensordicts that live on the CPU (an env's).
 
     Reads ``module.in_keys`` (moved to the module's device), writes ``module.out_keys`` back on the CPU.
-    ``getattr`` falls through to the wrapped module (``num_tokens``, ``horizon``...).
     """
-
-    def __init__(self, module: TensorDictModuleBase):
-        super().__init__()
-        self.module = module
-        self.in_keys, self.out_keys = list(module.in_keys), list(module.out_keys)
-
-    def __getattr__(self, name: str):
-        try:
-            return super().__getattr__(name)
-        except AttributeError:
-            return getattr(self._modules["module"], name)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         device = module_device(self.module)

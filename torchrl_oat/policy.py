@@ -47,6 +47,7 @@ from torchrl_oat.config import make_config
 from torchrl_oat.keys import PAD
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.transformer import Block, additive, causal_mask, ff_width
+from torchrl_oat.wrapper import Wrapper
 
 TOKEN_LOG_PROB_KEY = ("vla_action", "token_log_prob")
 """Per-token log-probabilities ``[*B, k]`` of the ids the policy wrote (0 after a sequence's end)."""
@@ -330,22 +331,13 @@ class TokenPolicy(TensorDictModuleBase):
         return load_module(cls, path, FILE_FORMAT)
 
 
-class PrefixActor(TensorDictModuleBase):
-    """A :class:`TokenPolicy` deciding with a fixed prefix ``k`` (shares the policy's weights, changes nothing).
-
-    Attributes fall through to the policy (``num_tokens``, ``config``...).
-    """
+class PrefixActor(Wrapper):
+    """A :class:`TokenPolicy` deciding with a fixed prefix ``k`` (shares the policy's weights, changes nothing;
+    attributes fall through to the policy)."""
 
     def __init__(self, policy: TokenPolicy, prefix: int | None):
-        super().__init__()
-        self.policy, self.prefix = policy, prefix
-        self.in_keys, self.out_keys = list(policy.in_keys), list(policy.out_keys)
-
-    def __getattr__(self, name: str):
-        try:
-            return super().__getattr__(name)
-        except AttributeError:
-            return getattr(self._modules["policy"], name)
+        super().__init__(policy)
+        self.prefix = prefix
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self.policy(tensordict, num_tokens=self.prefix)
+        return self.module(tensordict, num_tokens=self.prefix)
