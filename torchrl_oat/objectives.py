@@ -142,7 +142,7 @@ class TokenPPOLoss(ClipPPOLoss):
         >>> td["advantage"] = torch.randn(6, 1)
         >>> loss = TokenPPOLoss(policy, reference=policy, kl_coef=0.1)
         >>> out = loss(td)
-        >>> round(out["mean_ratio"].item(), 4), round(out["kl_ref"].item(), 4)  # before any update
+        >>> round(out["mean_ratio"].item(), 4), abs(round(out["kl_ref"].item(), 4))  # before any update
         (1.0, 0.0)
     """
 
