@@ -58,6 +58,8 @@ class Args:
     """Also write the aggregate as ``<docs>.{md,json}`` and ``<docs>.png`` (e.g. docs/results/metaworld_mt4)."""
     bc_args: str = ""
     """Extra flags for every bc_oat run (e.g. "--eval-episodes 20")."""
+    aggregate_only: bool = False
+    """Run nothing: aggregate the finished runs (each row over the seeds it has; the table says how many)."""
     quick: bool = False
     """Smoke run: bc_oat --quick, seeds 0 and 1 unless given; its numbers are not meaningful."""
 
@@ -183,7 +185,14 @@ def main(args: Args) -> dict:
     runs = {m: [] for m in ordered(args.tokenizers)}
     for seed in args.seeds:  # seed-major: every method of a seed shares its demos, and a partial run is balanced
         for method in runs:
-            runs[method].append(run_one(args, method, seed))
+            done = run_dir(args, method, seed) / "results.json"
+            if not args.aggregate_only:
+                runs[method].append(run_one(args, method, seed))
+            elif done.exists():
+                runs[method].append(json.loads(done.read_text()))
+    runs = {m: r for m, r in runs.items() if r}
+    if not runs:
+        raise SystemExit(f"no finished runs under {args.out}")
     table = aggregate(runs)
     machine = report.machine()
     command = "python recipes/benchmark_bc.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])

@@ -239,6 +239,10 @@ def test_benchmark_bc_quick_end_to_end(tmp_path):
     assert "| none@wall | chunk |" in printed and docs.with_suffix(".png").exists() and (out / "results.md").exists()
     again = run(*args)  # finished runs are skipped and counted once
     assert "bc_oat.py --tokenizer" not in again and json.loads(docs.with_suffix(".json").read_text())["table"] == table
+    partial = run("recipes/benchmark_bc.py", "--quick", "--aggregate-only", "--tokenizers", "oat", "oatx", "--seeds",
+                  "0", "1", "2", "--out", str(out), "--demos-root", str(tmp_path / "demos"))
+    summary = json.loads((out / "results.json").read_text())  # runs nothing; oatx has no finished run
+    assert list(summary["table"]) == ["oat"] and summary["table"]["oat"]["seeds"] == [0, 1] and "== " not in partial
 
 
 def test_benchmark_bc_rejects_unknown_methods(tmp_path):
