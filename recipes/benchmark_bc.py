@@ -57,7 +57,7 @@ class Args:
     docs: str | None = None
     """Also write the aggregate as ``<docs>.{md,json}`` and ``<docs>.png`` (e.g. docs/results/metaworld_mt4)."""
     bc_args: str = ""
-    """Extra flags for every bc_oat run (e.g. "--eval-episodes 20")."""
+    """Extra flags for every bc_oat run, given with an equals sign: ``--bc-args="--prefixes 8"``."""
     aggregate_only: bool = False
     """Run nothing: aggregate the finished runs (each row over the seeds it has; the table says how many)."""
     quick: bool = False
@@ -134,7 +134,7 @@ def aggregate(runs: dict[str, list[dict]]) -> dict:
 
 def markdown(table: dict, header: str) -> str:
     lines = [header, "", "| method | k | success (mean [95% interval]) | seed s.d. | of expert | per task "
-             "| tokenizer MSE | latency ms | train s | seeds × episodes |", "|---" * 10 + "|"]
+             "| tokenizer MSE | latency ms | policy steps | train s | seeds × episodes |", "|---" * 11 + "|"]
     for method, entry in table.items():
         for k, row in entry["by_k"].items():
             s, mse = row["success"], row["val_mse"]
@@ -143,7 +143,8 @@ def markdown(table: dict, header: str) -> str:
                 f"| {method} | {k} | {s['mean']:.3f} [{s['low']:.3f}, {s['high']:.3f}] | {s['seed_std']:.3f} | "
                 f"{s['mean'] / entry['expert_success']:.2f} | {tasks} | "
                 + (f"{mse['mean']:.4f} ± {mse['high'] - mse['mean']:.4f}" if mse else "–")
-                + f" | {row['latency_ms']:.2f} | {entry['train_seconds']['mean']:.0f} | "
+                + f" | {row['latency_ms']:.2f} | {round(sum(entry['policy_steps']) / len(entry['policy_steps']))} | "
+                f"{entry['train_seconds']['mean']:.0f} | "
                 f"{s['seeds']} × {s['episodes'] // s['seeds']} |")
     expert = sum(e["expert_success"] for e in table.values()) / len(table)
     return "\n".join(lines) + f"\n\nExpert (scripted, demo generation): {expert:.3f} mean success over tasks.\n"
@@ -169,6 +170,7 @@ def plot(table: dict, path: Path) -> None:
                label="expert")
     ax.set(xlabel="tokens k", ylabel="success rate", ylim=(0, 1.05), xscale="log", xticks=ks or [1])
     ax.set_xticklabels([str(k) for k in ks] or ["1"])
+    ax.minorticks_off()
     ax.legend(fontsize=7, ncol=2)
     report.save_figure(fig, path)
 
