@@ -27,9 +27,10 @@ from torchrl_oat import keys, metrics, report
 from torchrl_oat.agent import ChunkAgent, TokenAgent
 from torchrl_oat.bc import TRAIN_DEFAULTS, train_policy
 from torchrl_oat.chunk_policy import ChunkPolicy
+from torchrl_oat.config import parse_fields
 from torchrl_oat.demos import generate_demos, load_demos, package_versions
 from torchrl_oat.device import module_device, resolve_device
-from torchrl_oat.evaluation import evaluate_policy, latency_by_prefix
+from torchrl_oat.evaluation import evaluate_agent, latency_by_prefix
 from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.tokenizer_training import train_config, train_tokenizer
 from torchrl_oat.tokenizers import load_tokenizer
@@ -50,7 +51,11 @@ class Args:
     demo_styles: int = 1
     """Expert strategies per task: N > 1 trains on multimodal demos (metaworld; see generate_demos.py --styles)."""
     tokenizer: str = "oat"
-    """oat, oatx, quest, bin, fast, or none (a continuous chunk-regression policy, same encoder and budget)."""
+    """oat, oatx, quest, faster, bin, fast, or none (a continuous chunk-regression policy, same encoder and
+    budget)."""
+    tokenizer_fields: str = ""
+    """Tokenizer config overrides, ``field=value,...`` (e.g. ``patch_steps=8,levels=3`` for a 24-token FASTER;
+    the run directory does not name them: pass --out)."""
     objective: str = "default"
     """OAT's nested-dropout objective: default (the package's) or reference (the OAT paper's: one prefix per
     sample, k uniform over {1, 2, 4, 8})."""
@@ -58,6 +63,8 @@ class Args:
     """Tokenizer training steps (default: the kind's CPU-sized default)."""
     policy_steps: int = TRAIN_DEFAULTS["steps"]
     """Policy training steps (batch 256)."""
+    block_size: int = 1
+    """Token policy: ids predicted per forward pass (block-wise autoregressive decoding; divides K)."""
     eval_episodes: int = 50
     """Evaluation episodes per task, for each prefix length."""
     prefixes: tuple[int, ...] = (1, 2, 4, 8)
@@ -94,6 +101,12 @@ def main(args: Args) -> dict:
         raise SystemExit(f"--objective must be default or reference, got {args.objective!r}")
     if args.objective == "reference" and args.tokenizer != "oat":
         raise SystemExit(f"--objective reference applies to --tokenizer oat, not {args.tokenizer!r}")
+    if args.block_size != 1 and args.tokenizer == "none":
+        raise SystemExit("--block-size applies to token policies, not --tokenizer none")
+    try:
+        tok_fields = parse_fields(args.tokenizer_fields)
+    except ValueError as err:
+        raise SystemExit(f"--tokenizer-fields: {err}") from None
     try:
         device = resolve_device(args.device)
     except ValueError as err:
@@ -103,7 +116,8 @@ def main(args: Args) -> dict:
         args.tokenizer_steps = args.tokenizer_steps or 20  # budgets given on the command line are kept
         args.policy_steps = 20 if args.policy_steps == TRAIN_DEFAULTS["steps"] else args.policy_steps
     tasks_name = args.tasks.replace(",", "+")
-    run_name = args.tokenizer + ("-reference" if args.objective == "reference" else "")
+    run_name = (args.tokenizer + ("-reference" if args.objective == "reference" else "")
+                + (f"-b{args.block_size}" if args.block_size != 1 else ""))
     styled = f"-styles{args.demo_styles}" if args.demo_styles > 1 else ""
     out = Path(args.out or f"runs/{args.suite}-{tasks_name}{styled}-{run_name}-seed{args.seed}"
                            + ("-quick" if args.quick else ""))
@@ -138,8 +152,9 @@ def main(args: Args) -> dict:
             reference = OAT_REFERENCE if args.objective == "reference" else {}
             overrides = {"bf16": args.bf16} | ({"steps": args.tokenizer_steps} if args.tokenizer_steps else {})
             model = ({"width": 32, "encoder_depth": 1, "decoder_depth": 1} if args.tokenizer in ("oat", "oatx")
-                     else {"width": 32}) if args.quick and args.tokenizer in ("oat", "oatx", "quest") else {}
+                     else {"width": 32}) if args.quick and args.tokenizer in ("oat", "oatx", "quest", "faster") else {}
             model |= reference  # OATConfig fields
+            model |= tok_fields
             tick = time.perf_counter()
             tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
                                   checkpoint=out / "tokenizer.ckpt", resume=args.resume, logger=logger,
@@ -164,8 +179,9 @@ def main(args: Args) -> dict:
         cfg = TrainConfig(**{**TRAIN_DEFAULTS, "steps": args.policy_steps, "bf16": args.bf16,
                              **({"warmup": 5} if args.quick else {})})
         tick = time.perf_counter()
+        blocks = {"block_size": args.block_size} if args.block_size != 1 else {}
         policy = train_policy(windows, tok, cfg=cfg, checkpoint=out / "policy.ckpt", resume=args.resume,
-                              logger=logger, device=device, **small)
+                              logger=logger, device=device, **small, **blocks)
         policy.save(policy_path)
         seconds["policy"] = time.perf_counter() - tick
         report.write_json(seconds_path, seconds)
@@ -176,7 +192,7 @@ def main(args: Args) -> dict:
     agent.save(out / "agent.pt")
 
     # 4. closed-loop evaluation per prefix length, and latency at batch 1
-    prefixes = [k for k in args.prefixes if tok is not None and tok.prefix_decodable and k <= tok.num_tokens] or [None]
+    prefixes = (metrics.prefix_lengths_for(tok, args.prefixes) if tok is not None else []) or [None]
     evals = {}
     for k in prefixes:
         name = str(k or (tok.num_tokens if tok is not None else "chunk"))
@@ -184,9 +200,8 @@ def main(args: Args) -> dict:
         if path.exists():
             evals[name] = json.loads(path.read_text())
         else:
-            evals[name] = evaluate_policy(
-                policy, args.suite, meta["tasks"], tokenizer=tok, episodes_per_task=args.eval_episodes,
-                num_tokens=k, num_envs=args.num_envs, num_exec=args.num_exec, seed=args.seed,
+            evals[name] = evaluate_agent(
+                agent, prefix=k, episodes_per_task=args.eval_episodes, num_envs=args.num_envs, seed=args.seed,
                 exploration=ExplorationType.DETERMINISTIC if args.greedy else ExplorationType.RANDOM)
             report.write_json(path, evals[name])
         logger.log_scalar("eval/success", evals[name]["success"], step=int(k or 0))
@@ -194,7 +209,7 @@ def main(args: Args) -> dict:
               f"({', '.join(f'{t} {s:.2f}' for t, s in evals[name]['success_by_task'].items())})")
     obs = windows.val[:1].select(keys.OBS_HISTORY, keys.TASK)
     torch.set_num_threads(1)  # batch-1 decisions are op-overhead bound: one thread is fastest here
-    latency = latency_by_prefix({name: (policy, tok, k) for name, k in zip(evals, prefixes, strict=True)}, obs,
+    latency = latency_by_prefix({name: (agent, k) for name, k in zip(evals, prefixes, strict=True)}, obs,
                                 rounds=2 if args.quick else 5)
 
     results = {

@@ -8,7 +8,9 @@ Each (tokenizer, seed) is one ``recipes/bc_oat.py`` run in its own process, in `
 on demos shared per seed (``<demos-root>/<suite>-<tasks>-<n>-seed<s>``, bc_oat's naming); a finished run
 (its ``results.json``) is skipped and a killed one resumes from its checkpoints. ``none@wall`` is the
 continuous baseline given OAT's training wall time (tokenizer + policy, same seed) instead of the same policy
-steps: its step count is OAT's training seconds over the plain ``none`` run's seconds per step.
+steps: its step count is OAT's training seconds over the plain ``none`` run's seconds per step. ``KIND@bN``
+(e.g. ``oat@b4``) trains the token policy with block-wise decoding, ``N`` ids per forward pass, on the
+tokenizer of the same seed's ``KIND`` run (copied, so that only the decoding differs).
 
 The aggregate — success per k with the mean over seeds and a 95% two-level bootstrap interval (seeds, then
 episodes), the seeds' standard deviation, the share of the expert, per-task means, tokenizer MSE by prefix
@@ -21,6 +23,7 @@ from __future__ import annotations
 import datetime
 import json
 import shlex
+import shutil
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -33,7 +36,18 @@ from torchrl_oat.stats import counts_from_eval, mean_interval, success_interval
 
 ROOT = Path(__file__).resolve().parents[1]
 WALL = "none@wall"
-METHODS = ("oat", "oatx", "quest", "bin", "fast", "none", WALL)
+METHODS = ("oat", "oatx", "quest", "faster", "bin", "fast", "none", WALL)
+"""The methods; a tokenizer kind may also carry a block size, ``oat@b4``."""
+
+
+def split_method(method: str) -> tuple[str, int]:
+    """``"oat@b4"`` → (``"oat"``, 4); ``"oat"`` → (``"oat"``, 1); none@wall stays whole."""
+    kind, _, block = method.partition("@")
+    if method == WALL or not block:
+        return method, 1
+    if not (block.startswith("b") and block[1:].isdigit() and int(block[1:]) >= 1) or kind in ("none", WALL):
+        raise ValueError(f"{method!r}: a block size is written KIND@bN with a tokenizer kind, e.g. oat@b4")
+    return kind, int(block[1:])
 
 
 @dataclass
@@ -91,7 +105,13 @@ def run_one(args: Args, method: str, seed: int) -> dict:
     if (out / "results.json").exists():
         print(f"== {method} seed {seed}: done ({out / 'results.json'})", flush=True)
         return json.loads((out / "results.json").read_text())
-    flags = ["--tokenizer", "none" if method == WALL else method, "--seed", str(seed), "--out", str(out),
+    kind, block = split_method(method)
+    if block > 1:  # the same tokenizer as the plain run of this seed: only the decoding differs
+        plain = run_dir(args, kind, seed) / "tokenizer.pt"
+        out.mkdir(parents=True, exist_ok=True)
+        if plain.exists() and not (out / "tokenizer.pt").exists():
+            shutil.copyfile(plain, out / "tokenizer.pt")
+    flags = ["--tokenizer", "none" if method == WALL else kind, "--seed", str(seed), "--out", str(out),
              "--demos-dir", str(demos_dir(args, seed)), "--suite", args.suite, "--tasks", args.tasks,
              "--demos-per-task", str(args.demos_per_task), "--demo-styles", str(args.styles), "--resume",
              *shlex.split(args.bc_args)]
@@ -99,15 +119,19 @@ def run_one(args: Args, method: str, seed: int) -> dict:
         flags.append("--quick")
     if method == WALL:
         flags += ["--policy-steps", str(wall_matched_steps(args, seed))]
+    if block > 1:
+        flags += ["--block-size", str(block)]
     print(f"== {method} seed {seed}: bc_oat.py {' '.join(flags)}", flush=True)
     subprocess.run([sys.executable, str(ROOT / "recipes" / "bc_oat.py"), *flags], check=True)
     return json.loads((out / "results.json").read_text())
 
 
 def ordered(methods: list[str]) -> list[str]:
-    """Run order (a none@wall run needs its seed's oat and none runs first, which then join the table)."""
+    """Run order (a none@wall run needs its seed's oat and none runs first, a KIND@bN run its KIND run; they
+    then join the table)."""
     extra = [m for m in ("oat", "none") if WALL in methods and m not in methods]
-    return sorted(set(methods) | set(extra), key=METHODS.index)
+    extra += [split_method(m)[0] for m in methods if split_method(m)[1] > 1]
+    return sorted(set(methods) | set(extra), key=lambda m: (METHODS.index(split_method(m)[0]), split_method(m)[1]))
 
 
 def aggregate(runs: dict[str, list[dict]]) -> dict:
@@ -176,9 +200,12 @@ def plot(table: dict, path: Path) -> None:
 
 
 def main(args: Args) -> dict:
-    bad = [m for m in args.tokenizers if m not in METHODS]
+    try:
+        bad = [m for m in args.tokenizers if split_method(m)[0] not in METHODS]
+    except ValueError as err:
+        raise SystemExit(f"--tokenizers: {err}") from None
     if bad:
-        raise SystemExit(f"unknown --tokenizers {bad}; valid: {', '.join(METHODS)}")
+        raise SystemExit(f"unknown --tokenizers {bad}; valid: {', '.join(METHODS)} (a kind may add @bN)")
     if args.quick:
         args.demos_per_task = 2  # what bc_oat --quick generates, so the shared demo directories say so
     if args.out == "runs/benchmark_bc":

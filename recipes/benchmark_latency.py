@@ -1,79 +1,98 @@
-"""Decision latency at batch 1: OAT with k = 1, 2, 4, 8 tokens versus Bin, on the same policy backbone.
+"""Decision latency: OAT with k = 1, 2, 4, 8 tokens, block-wise decoding (BAR, b = 2, 4, 8) for OAT8 and
+FASTER8, and Bin, on the same policy backbone, at batch 1 and 8.
 
     python recipes/benchmark_latency.py                       # untrained models of the default sizes
     python recipes/benchmark_latency.py --run runs/metaworld-mt4-oat-seed0 --bin-run runs/metaworld-mt4-bin-seed0
 
-A decision is: encode the observation, sample k ids with the KV cache, decode the chunk. Latency does not
-depend on the weights' values, so by default the models are freshly built with the default sizes; ``--run``
-/ ``--bin-run`` measure a bc_oat run's own policy and tokenizer instead. The measurements are interleaved
-(round-robin over the configurations, ``--rounds`` times) so that the machine's load drifts affect every
-configuration alike; the medians and the Bin / OAT8 ratio are printed and written as JSON.
+A decision is: encode the observation, sample k ids with the KV cache (b ids per forward pass under BAR),
+decode the chunk. Latency does not depend on the weights' values, so by default the models are freshly built
+with the default sizes; ``--run`` / ``--bin-run`` measure a bc_oat run's own policy and tokenizer instead (BAR
+configurations are then fresh policies of the same sizes). The measurements are interleaved (round-robin over
+the configurations, ``--rounds`` times) so that the machine's load drifts affect every configuration alike;
+the medians, the Bin / OAT8 ratio and the OAT8 / BAR ratios are printed and written as JSON.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 import tyro
 from tensordict import TensorDict
 
 from torchrl_oat import keys, report
+from torchrl_oat.agent import TokenAgent, load_agent
+from torchrl_oat.envs import resolve_tasks
 from torchrl_oat.evaluation import latency_by_prefix
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.policy import TokenPolicy
-from torchrl_oat.tokenizers import load_tokenizer
 from torchrl_oat.tokenizers.factory import build_tokenizer
+from torchrl_oat.tokenizers.faster import DIM_GROUPS
 
 
 @dataclass
 class Args:
     run: str | None = None
-    """A bc_oat run directory with an OAT tokenizer.pt and policy.pt (default: fresh default-size models)."""
+    """A bc_oat OAT run (its agent.pt, or the file itself; default: fresh default-size models)."""
     bin_run: str | None = None
-    """A bc_oat run directory with a Bin tokenizer and policy (default: fresh default-size models)."""
-    obs_dim: int = 39
-    """O of the fresh models (MetaWorld's 39)."""
-    num_tasks: int = 4
-    """T of the fresh models."""
-    action_dim: int = 4
-    """D of the fresh models."""
+    """A bc_oat Bin run (its agent.pt; default: fresh default-size models)."""
     rounds: int = 10
     """Round-robin rounds; each measures every configuration ``repeats`` times."""
     repeats: int = 20
     """Decisions per configuration per round."""
     threads: int = 1
     """torch threads (batch-1 decisions are op-overhead bound: 1 is fastest here)."""
+    batches: tuple[int, ...] = (1, 8)
+    """Observation batch sizes (1: one robot; 8: the evaluation's vectorised envs)."""
+    blocks: tuple[int, ...] = (2, 4, 8)
+    """BAR block sizes for OAT8 (and 4 for FASTER8, when it divides its K)."""
     out: str = "runs/latency.json"
     """Where the JSON goes."""
 
 
-def load_or_build(run: str | None, kind: str, args: Args):
-    if run is not None:
-        return TokenPolicy.load(Path(run) / "policy.pt"), load_tokenizer(Path(run) / "tokenizer.pt")
-    norm = ActionNormalizer(-torch.ones(args.action_dim), torch.ones(args.action_dim))
-    tok = build_tokenizer(kind, norm, 32).eval()
-    policy = TokenPolicy(obs_dim=args.obs_dim, num_tasks=args.num_tasks, vocab_size=tok.vocab_size,
-                         num_tokens=tok.num_tokens).eval()  # TokenPolicyConfig's defaults
-    return policy, tok
+def with_policy(tok, like: TokenAgent, block_size: int = 1) -> TokenAgent:
+    """``tok`` with a fresh policy of TokenPolicyConfig's default sizes (``block_size`` ids per forward) for the
+    observations and tasks of the agent ``like``."""
+    policy = TokenPolicy(obs_dim=like.policy.config["obs_dim"], num_tasks=len(like.tasks), vocab_size=tok.vocab_size,
+                         num_tokens=tok.num_tokens, block_size=block_size).eval()
+    return TokenAgent(tok, policy, suite=like.suite, tasks=like.tasks, num_exec=like.num_exec)
+
+
+def fresh(kind: str, **tokenizer_fields) -> TokenAgent:
+    """A fresh tokenizer of ``kind`` and a fresh default-size policy for MetaWorld MT4."""
+    tok = build_tokenizer(kind, ActionNormalizer(-torch.ones(4), torch.ones(4)), 32, **tokenizer_fields).eval()
+    tasks = resolve_tasks("metaworld", "mt4")
+    policy = TokenPolicy(obs_dim=39, num_tasks=len(tasks), vocab_size=tok.vocab_size, num_tokens=tok.num_tokens)
+    return TokenAgent(tok, policy.eval(), suite="metaworld", tasks=tasks, num_exec=16)
 
 
 def main(args: Args) -> dict:
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
-    oat, oat_tok = load_or_build(args.run, "oat", args)
-    bin_policy, bin_tok = load_or_build(args.bin_run, "bin", args)
-    obs = TensorDict({keys.OBS_HISTORY: torch.randn(1, oat.obs_horizon, oat.config["obs_dim"]),
-                      keys.TASK: torch.eye(oat.config["num_tasks"])[:1]}, [1])
-    configs = {f"oat{k}": (oat, oat_tok, k) for k in (1, 2, 4, 8)} | {"bin": (bin_policy, bin_tok, None)}
-    median = latency_by_prefix(configs, obs, rounds=args.rounds, repeats=args.repeats)
-    results = {"latency_ms": median, "bin_over_oat8": median["bin"] / median["oat8"],
-               "tokens": {"oat": oat_tok.num_tokens, "bin": bin_tok.num_tokens}, "threads": args.threads,
-               "backbone": {k: oat.config[k] for k in ("width", "depth", "heads")}}
-    for name, ms in median.items():
-        print(f"{name:>5}: {ms:7.2f} ms")
-    print(f"Bin / OAT8 latency ratio: {results['bin_over_oat8']:.1f}")
+    oat = load_agent(args.run) if args.run else fresh("oat")
+    bins = load_agent(args.bin_run) if args.bin_run else fresh("bin")
+    faster = with_policy(fresh("faster", dim_groups=DIM_GROUPS["metaworld"]).tokenizer, oat)
+    K = faster.num_tokens
+    configs = {f"oat{k}": (oat, k) for k in (1, 2, 4, 8)}
+    configs |= {f"oat8-b{b}": (with_policy(oat.tokenizer, oat, b), None) for b in args.blocks}
+    configs |= {f"faster{K}": (faster, None)}
+    if 4 in args.blocks and K % 4 == 0:
+        configs[f"faster{K}-b4"] = (with_policy(faster.tokenizer, oat, 4), None)
+    configs["bin"] = (bins, None)
+    obs_horizon, obs_dim, num_tasks = oat.obs_horizon, oat.policy.config["obs_dim"], len(oat.tasks)
+    results = {"latency_ms": {}, "tokens": {"oat": oat.num_tokens, "faster": K, "bin": bins.num_tokens},
+               "threads": args.threads, "backbone": {k: oat.policy.config[k] for k in ("width", "depth", "heads")},
+               "machine": report.machine()}
+    for batch in args.batches:
+        obs = TensorDict({keys.OBS_HISTORY: torch.randn(batch, obs_horizon, obs_dim),
+                          keys.TASK: torch.eye(num_tasks)[torch.arange(batch) % num_tasks]}, [batch])
+        median = latency_by_prefix(configs, obs, rounds=args.rounds, repeats=args.repeats)
+        results["latency_ms"][f"batch{batch}"] = median
+        print(f"batch {batch}:")
+        for name, ms in median.items():
+            print(f"  {name:>10}: {ms:7.2f} ms")
+        print(f"  Bin / OAT8: {median['bin'] / median['oat8']:.1f}; OAT8 / BAR: "
+              + ", ".join(f"b={b} {median['oat8'] / median[f'oat8-b{b}']:.2f}" for b in args.blocks))
     report.write_json(args.out, results)
     return results
 

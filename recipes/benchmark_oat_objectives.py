@@ -16,7 +16,6 @@ wall time, the spread of the k = 8 MSE over seeds — goes to ``<out>/results.{j
 
 from __future__ import annotations
 
-import ast
 import json
 import logging
 import statistics
@@ -28,9 +27,10 @@ import torch
 import tyro
 
 from torchrl_oat import keys, metrics, report
+from torchrl_oat.config import parse_fields
 from torchrl_oat.demos import generate_demos, load_demos
 from torchrl_oat.normalize import ActionNormalizer
-from torchrl_oat.tokenizer_training import BATCH_SIZE, train_config, train_tokenizer
+from torchrl_oat.tokenizer_training import BATCH_SIZE, suite_fields, train_config, train_tokenizer
 from torchrl_oat.tokenizers.factory import build_tokenizer
 from torchrl_oat.tokenizers.oat import OAT_REFERENCE
 from torchrl_oat.training import TrainConfig
@@ -64,16 +64,12 @@ def parse_variant(spec: str) -> tuple[str, dict, dict]:
     name, _, body = spec.partition(":")
     if name == "reference" and not body:
         return name, dict(OAT_REFERENCE), {}
-    model, train = {}, {}
-    for item in filter(None, body.split(",")):
-        key, eq, raw = item.partition("=")
-        if not eq:
-            raise SystemExit(f"variant {spec!r}: {item!r} is not field=value")
-        try:
-            value = ast.literal_eval(raw)
-        except (ValueError, SyntaxError):
-            value = raw  # a bare string such as full+one
-        (train if key in TRAIN_FIELDS else model)[key] = value
+    try:
+        parsed = parse_fields(body)
+    except ValueError as err:
+        raise SystemExit(f"variant {spec!r}: {err}") from None
+    model = {k: v for k, v in parsed.items() if k not in TRAIN_FIELDS}
+    train = {k: v for k, v in parsed.items() if k in TRAIN_FIELDS}
     return name, model, train
 
 
@@ -95,8 +91,11 @@ def step_costs(specs: list[tuple[str, dict, dict]], windows: DemoWindows, rounds
     so that every variant sees the same machine load; the median round counts."""
     norm = ActionNormalizer.fit(windows.train_actions)
     x = norm.normalize(windows.train[keys.ACTION_CHUNK_KEY][:BATCH_SIZE])
-    probes = {name: build_tokenizer(model.get("kind", "oat"), norm, windows.horizon,
-                                    **{k: v for k, v in model.items() if k != "kind"}) for name, model, _ in specs}
+    probes = {}
+    for name, model, _ in specs:
+        kind = model.get("kind", "oat")
+        fields = suite_fields(kind, windows.suite) | {k: v for k, v in model.items() if k != "kind"}
+        probes[name] = build_tokenizer(kind, norm, windows.horizon, **fields)
     times = {name: [] for name in probes}
     for _ in range(rounds):
         for name, probe in probes.items():
@@ -126,14 +125,16 @@ def aggregate(runs: list[dict], variants: list[str]) -> list[dict]:
 
 
 def table(rows: list[dict]) -> str:
-    ks = list(rows[0]["mse"])
-    head = ["variant", "seeds", *(f"k={k}" for k in ks), f"exec k={ks[-1]}", f"k={ks[-1]} per seed", "max/min",
-            "steps", "steps/min", "wall s"]
+    """The markdown table; the columns are every prefix length any row has (FASTER: its whole levels only)."""
+    ks = sorted({k for r in rows for k in r["mse"]}, key=lambda k: (k == "full", int(k) if k.isdigit() else 0))
+    head = ["variant", "seeds", *(f"k={k}" for k in ks), "exec full", "full per seed", "max/min", "steps",
+            "steps/min", "wall s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
+        last = list(r["mse"])[-1]
         lines.append("| " + " | ".join([
-            r["variant"], str(len(r["seeds"])), *(f"{r['mse'][k]:.4f}" for k in ks),
-            f"{r['mse_executed'][ks[-1]]:.4f}", " / ".join(f"{v:.4f}" for v in r["full_mse_by_seed"]),
+            r["variant"], str(len(r["seeds"])), *(f"{r['mse'][k]:.4f}" if k in r["mse"] else "–" for k in ks),
+            f"{r['mse_executed'][last]:.4f}", " / ".join(f"{v:.4f}" for v in r["full_mse_by_seed"]),
             f"{r['full_max_over_min']:.2f}", f"{r['steps']:.0f}", f"{r['steps_per_min']:.0f}", f"{r['wall_s']:.0f}",
         ]) + " |")
     return "\n".join(lines) + "\n"

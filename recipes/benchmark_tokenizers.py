@@ -92,7 +92,7 @@ def plot(results: dict, toks: dict, val_x: torch.Tensor, out: Path) -> None:
     ax.set(xscale="log", yscale="log", xlabel="tokens decoded (k)", ylabel="validation MSE (normalised)")
     ax.legend(fontsize=7)
     report.save_figure(fig, out.with_name(out.stem + "_mse_by_prefix.png"))
-    prefix = [(n, t) for n, t in toks.items() if t.prefix_decodable]
+    prefix = [(n, t) for n, t in toks.items() if len(t.prefix_lengths) > 1]
     if not prefix:
         return
     name, tok = prefix[0]

@@ -26,7 +26,7 @@ from torchrl_oat.agent import TokenAgent, load_agent
 from torchrl_oat.demos import package_versions
 from torchrl_oat.device import resolve_device
 from torchrl_oat.envs import resolve_tasks
-from torchrl_oat.evaluation import evaluate_policy
+from torchrl_oat.evaluation import evaluate_agent
 from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.rl import RLConfig, finetune
 
@@ -116,8 +116,9 @@ def main(args: Args) -> dict:
         path = out / "eval" / f"{name}.json"
         if path.exists():
             return json.loads(path.read_text())
-        result = evaluate_policy(policy, agent.suite, tasks, tokenizer=tok, episodes_per_task=episodes, num_tokens=k,
-                                 num_envs=eval_envs, num_exec=agent.num_exec, seed=eval_seed, task_set=task_set)
+        current = TokenAgent(tok, policy, suite=agent.suite, tasks=task_set, num_exec=agent.num_exec)
+        result = evaluate_agent(current, tasks, prefix=k, episodes_per_task=episodes, num_envs=eval_envs,
+                                seed=eval_seed)
         if name in ("before", "after"):
             report.write_json(path, result)
         return result

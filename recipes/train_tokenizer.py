@@ -3,7 +3,7 @@
     python recipes/train_tokenizer.py --tokenizer oat --demos runs/demos/mt4 --out runs/tok/oat.pt
     python recipes/train_tokenizer.py --tokenizer fast --demos runs/demos/mt4 --out runs/tok/fast.pt
 
-Learned tokenizers (oat, oatx, quest) train with the package's fit loop: bf16 autocast, EMA weights,
+Learned tokenizers (oat, oatx, quest, faster) train with the package's fit loop: bf16 autocast, EMA weights,
 a CSV log next to the output, and an atomic checkpoint that ``--resume`` continues from.
 """
 
@@ -17,6 +17,7 @@ import torch
 import tyro
 from torchrl.record.loggers import CSVLogger
 
+from torchrl_oat.config import parse_fields
 from torchrl_oat.demos import load_demos
 from torchrl_oat.tokenizer_training import train_config, train_tokenizer
 from torchrl_oat.tokenizers.factory import KINDS
@@ -30,7 +31,9 @@ class Args:
     out: str
     """The tokenizer file to write."""
     tokenizer: str = "oat"
-    """One of oat, oatx, quest, bin, fast."""
+    """One of oat, oatx, quest, faster, bin, fast."""
+    fields: str = ""
+    """Tokenizer config overrides, ``field=value,...`` (e.g. ``patch_steps=8,levels=3``)."""
     steps: int | None = None
     """Training steps (default: the kind's CPU-sized default)."""
     horizon: int = 32
@@ -54,7 +57,11 @@ def main(args: Args) -> None:
     overrides = {"bf16": args.bf16} | ({"steps": args.steps} if args.steps else {}) | (
         {"steps": 20, "warmup": 5} if args.quick else {})
     model = {"width": 32, "encoder_depth": 1, "decoder_depth": 1} if args.quick and args.tokenizer in (
-        "oat", "oatx", "quest") else {}
+        "oat", "oatx", "quest", "faster") else {}
+    try:
+        model |= parse_fields(args.fields)
+    except ValueError as err:
+        raise SystemExit(f"--fields: {err}") from None
     logger = CSVLogger(exp_name=out.stem, log_dir=str(out.parent / "logs"))
     tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
                           checkpoint=out.with_name(out.name + ".ckpt"), resume=args.resume, logger=logger, **model)

@@ -1,23 +1,27 @@
 """Evaluation envs, closed-loop success over fixed episodes, latency."""
 
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, check_env_specs
 
 from torchrl_oat import keys
+from torchrl_oat.agent import ChunkAgent, TokenAgent
+from torchrl_oat.chunk_policy import ChunkPolicy
 from torchrl_oat.envs import make_env
-from torchrl_oat.evaluation import decision_latency, evaluate_policy, make_eval_env
+from torchrl_oat.evaluation import decision_latency, evaluate_agent, make_eval_env
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.tokenizers import BinTokenizer
 from torchrl_oat.tokenizers.factory import build_tokenizer
+from torchrl_oat.transforms import ExecuteChunk
 
 TASKS = ["coffee-pull", "box-close"]
 
 
 def test_eval_env_history_is_per_simulator_step():
-    env = make_eval_env("metaworld", "coffee-pull", tasks=["coffee-pull"], tokenizer=None, horizon=8, action_dim=4,
-                        num_exec=4)
+    env = make_eval_env("metaworld", "coffee-pull", tasks=["coffee-pull"],
+                        transform=lambda: ExecuteChunk(8, 4, num_exec=4))
     check_env_specs(env)
     td = env.reset(TensorDict({keys.RESET_SEED: torch.tensor(7)}))
     assert torch.equal(td[keys.OBS_HISTORY][0], td[keys.OBS_HISTORY][1])  # padded with the first observation
@@ -35,25 +39,27 @@ def test_eval_env_history_is_per_simulator_step():
 
 def test_prefix_env_declares_k_ids():
     tok = build_tokenizer("oat", ActionNormalizer(-torch.ones(4), torch.ones(4)), 32, width=32)
-    env = make_eval_env("metaworld", "coffee-pull", tasks=["coffee-pull"], tokenizer=tok, horizon=32, action_dim=4,
-                        num_tokens=2)
+    agent = TokenAgent(tok, policy_for(tok, tasks=["coffee-pull"]), suite="metaworld", tasks=["coffee-pull"],
+                       num_exec=16)
+    env = agent.make_env("coffee-pull", prefix=2)
     assert env.full_action_spec[keys.ACTION_TOKENS_KEY].shape == (2,)
     check_env_specs(env)
 
 
-def policy_for(tok):
+def policy_for(tok, tasks=TASKS):
     torch.manual_seed(0)
-    return TokenPolicy(obs_dim=39, num_tasks=len(TASKS), vocab_size=tok.vocab_size, num_tokens=tok.num_tokens,
+    return TokenPolicy(obs_dim=39, num_tasks=len(tasks), vocab_size=tok.vocab_size, num_tokens=tok.num_tokens,
                        width=32, depth=1)
 
 
-def test_evaluate_policy_is_reproducible_over_fixed_episodes():
+def test_evaluate_agent_is_reproducible_over_fixed_episodes():
     tok = build_tokenizer("oat", ActionNormalizer(-torch.ones(4), torch.ones(4)), 32, width=32)
     policy = policy_for(tok)
-    kwargs = dict(tokenizer=tok, episodes_per_task=3, num_envs=4, max_steps=40, progress=False,
+    agent = TokenAgent(tok, policy, suite="metaworld", tasks=TASKS, num_exec=16)
+    kwargs = dict(episodes_per_task=3, num_envs=4, max_steps=40, progress=False,
                   exploration=ExplorationType.DETERMINISTIC)
-    a = evaluate_policy(policy, "metaworld", TASKS, num_tokens=2, **kwargs)
-    b = evaluate_policy(policy, "metaworld", TASKS, num_tokens=2, parallel=False, **kwargs)
+    a = evaluate_agent(agent, prefix=2, **kwargs)
+    b = evaluate_agent(agent, prefix=2, parallel=False, **kwargs)
     assert a["episodes"] == 6 and set(a["success_by_task"]) == {"coffee-pull-v3", "box-close-v3"}
     assert a["success_by_task"] == b["success_by_task"] and a["env_steps"] == b["env_steps"]
     assert 0 < a["env_steps"] <= 6 * 40 and a["env_steps"] / 16 <= a["decisions"] <= 6 * 3
@@ -64,4 +70,21 @@ def test_decision_latency_is_measured():
     tok = BinTokenizer(ActionNormalizer(-torch.ones(4), torch.ones(4)), horizon=4)
     policy = policy_for(tok)
     obs = TensorDict({keys.OBS_HISTORY: torch.zeros(1, 2, 39), keys.TASK: torch.ones(1, 2) / 2}, [1])
-    assert decision_latency(policy, tok, obs, repeats=3) > 0
+    agent = TokenAgent(tok, policy, suite="metaworld", tasks=TASKS, num_exec=4)
+    assert decision_latency(agent, obs, repeats=3) > 0
+    chunk = ChunkPolicy(obs_dim=39, num_tasks=2, horizon=4, action_dim=4, width=32).eval()
+    assert decision_latency(ChunkAgent(chunk, suite="metaworld", tasks=TASKS, num_exec=4), obs, repeats=3) > 0
+
+
+def test_evaluate_agent_on_some_of_its_tasks_keeps_their_episodes():
+    tok = BinTokenizer(ActionNormalizer(-torch.ones(4), torch.ones(4)), horizon=8)
+    agent = TokenAgent(tok, policy_for(tok), suite="metaworld", tasks=TASKS, num_exec=8)
+    kwargs = dict(episodes_per_task=2, num_envs=2, max_steps=16, parallel=False, progress=False,
+                  exploration=ExplorationType.DETERMINISTIC)
+    both, one = evaluate_agent(agent, **kwargs), evaluate_agent(agent, ["box-close"], **kwargs)
+    assert list(one["success_by_task"]) == ["box-close-v3"]
+    assert one["success_by_task"]["box-close-v3"] == both["success_by_task"]["box-close-v3"]
+    with pytest.raises(ValueError, match="not all in the agent's task set"):
+        evaluate_agent(agent, ["stick-pull"], **kwargs)
+    with pytest.raises(ValueError, match="prefix"):
+        evaluate_agent(agent, prefix=3, **kwargs)

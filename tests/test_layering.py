@@ -23,7 +23,8 @@ from torchrl_oat.tokenizers.factory import KINDS, build_tokenizer
 from torchrl_oat.transforms import OATDetokenize, OATTokenize
 norm = ActionNormalizer(-torch.ones(4), torch.ones(4))
 for kind in KINDS:
-    tok = build_tokenizer(kind, norm, horizon=8, **({} if kind in ("bin", "fast") else {"width": 32}))
+    sizes = {"bin": {}, "fast": {}, "faster": {"width": 32, "patch_steps": 4}}
+    tok = build_tokenizer(kind, norm, horizon=8, **sizes.get(kind, {"width": 32}))
     if kind == "fast":
         tok.fit(torch.rand(16, 8, 4) * 2 - 1)
     assert tok.decode(tok.encode(torch.zeros(2, 8, 4))).shape == (2, 8, 4)

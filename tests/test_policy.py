@@ -26,10 +26,11 @@ def small(vocab=50, K=8, **kw):
     return TokenPolicy(obs_dim=O, num_tasks=T, vocab_size=vocab, num_tokens=K, width=32, depth=2, **kw).eval()
 
 
-@pytest.mark.parametrize("kind", ["oat", "oatx", "quest", "bin", "fast"])
+@pytest.mark.parametrize("kind", ["oat", "oatx", "quest", "faster", "bin", "fast"])
 def test_shapes_for_every_tokenizer(kind):
     norm = ActionNormalizer(-torch.ones(2), torch.ones(2))
-    tok = build_tokenizer(kind, norm, 8, **({"width": 32} if kind in ("oat", "oatx", "quest") else {}))
+    sizes = {"faster": {"width": 32, "patch_steps": 4, "codebook_size": 64}}
+    tok = build_tokenizer(kind, norm, 8, **sizes.get(kind, {"width": 32} if kind in ("oat", "oatx", "quest") else {}))
     tok.fit(torch.cumsum(torch.randn(64, 8, 2) * 0.1, 1).clamp(-1, 1))
     policy = TokenPolicy(obs_dim=O, num_tasks=T, vocab_size=tok.vocab_size, num_tokens=tok.num_tokens,
                          variable_length=tok.variable_length, width=32, depth=1)
@@ -180,3 +181,49 @@ def test_cached_sampling_equals_the_full_forward_of_the_shared_block():
         logits = policy.teacher_forced(obs(), cached)  # the sampled (greedy) ids are each position's argmax
     top = logits[..., : policy.num_outputs].argmax(-1)
     assert torch.equal(top, cached)
+
+
+# -- block-wise autoregressive decoding (BAR) ---------------------------------------------------------
+@pytest.mark.parametrize("b", [2, 4, 8])
+def test_bar_cached_sampling_equals_uncached_and_get_dist(b):
+    policy = small(block_size=b)
+    for k in (8, 6, 3):  # whole blocks and a partial last block
+        for greedy in (False, True):
+            torch.manual_seed(5)
+            cached = policy.sample(obs(), k, greedy=greedy)
+            torch.manual_seed(5)
+            uncached = policy.sample(obs(), k, greedy=greedy, use_cache=False)
+            assert torch.equal(cached[0], uncached[0])
+            torch.testing.assert_close(cached[1], uncached[1], atol=1e-5, rtol=1e-5)
+    out = policy(obs(6))
+    recomputed = policy.get_dist(out).log_prob(out[keys.ACTION_TOKENS_KEY])
+    torch.testing.assert_close(recomputed, out[TOKEN_LOG_PROB_KEY], atol=1e-5, rtol=1e-5)
+
+
+def test_bar_predicts_a_block_from_the_earlier_blocks_only():
+    policy = small(block_size=4)
+    ids = torch.randint(50, (3, 8))
+    base = policy.teacher_forced(obs(3), ids)
+    changed = ids.clone()
+    changed[:, 5] = (changed[:, 5] + 1) % 50  # an id of the second block
+    again = policy.teacher_forced(obs(3), changed)
+    torch.testing.assert_close(again, base)  # no position reads an id of its own block or later
+    changed[:, 2] = (changed[:, 2] + 1) % 50  # an id of the first block: the second block's predictions move
+    moved = policy.teacher_forced(obs(3), changed)
+    torch.testing.assert_close(moved[:, :4], base[:, :4])
+    assert not torch.allclose(moved[:, 4:], base[:, 4:])
+
+
+def test_bar_with_block_size_one_is_the_plain_model():
+    plain, bar = small(), small(block_size=1)
+    ids = torch.randint(50, (3, 8))
+    torch.testing.assert_close(bar.teacher_forced(obs(3), ids), plain.teacher_forced(obs(3), ids))
+
+
+def test_bad_block_sizes_raise():
+    with pytest.raises(ValueError, match="does not divide"):
+        small(block_size=3)
+    with pytest.raises(ValueError, match="fixed-length"):
+        small(block_size=2, variable_length=True)
+    with pytest.raises(ValueError, match="block_size"):
+        small(block_size=0)

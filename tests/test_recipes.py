@@ -30,7 +30,7 @@ def test_generate_demos_recipe(tmp_path):
 def tokenizer_files(mw_demos_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("tok")
     files = []
-    for kind in ("oat", "oatx", "quest", "bin", "fast"):
+    for kind in ("oat", "oatx", "quest", "faster", "bin", "fast"):
         path = out / f"{kind}.pt"
         printed = run("recipes/train_tokenizer.py", "--tokenizer", kind, "--demos", str(mw_demos_dir),
                       "--out", str(path), "--quick")
@@ -43,7 +43,7 @@ def test_train_tokenizer_recipe_writes_loadable_files_and_logs(tokenizer_files):
     from torchrl_oat.tokenizers import load_tokenizer
 
     kinds = [load_tokenizer(p).kind for p in tokenizer_files]
-    assert kinds == ["oat", "oatx", "quest", "bin", "fast"]
+    assert kinds == ["oat", "oatx", "quest", "faster", "bin", "fast"]
     scalars = tokenizer_files[0].parent / "logs" / "oat" / "scalars" / "tokenizer_oat"
     assert (scalars / "mse.csv").exists() and (scalars / "lr.csv").exists()
 
@@ -67,8 +67,9 @@ def test_benchmark_tokenizers_recipe(mw_demos_dir, tokenizer_files, tmp_path):
     results = json.loads(out.read_text())
     assert set(results["oat"]["mse_by_prefix"]) == {"1", "2", "4", "8"}
     assert set(results["bin"]["mse_by_prefix"]) == {"full"} and results["bin"]["tokens_per_chunk"] == 128
-    for name in ("oat", "oatx", "quest", "bin"):
+    for name in ("oat", "oatx", "quest", "faster", "bin"):
         assert results[name]["decodable_rate"] == 1.0
+    assert set(results["faster"]["mse_by_prefix"]) == {"4", "8"}, "MetaWorld patches: 2 groups x 2 x 2 levels"
     assert 0.0 <= results["fast"]["decodable_rate"] < 1.0
     assert "train_chunks_per_s_bf16" in results["oat"] and "train_chunks_per_s_fp32" in results["quest"]
     assert (tmp_path / "bench_mse_by_prefix.png").exists() and (tmp_path / "bench_prefix_lab.png").exists()
@@ -107,16 +108,15 @@ def test_agent_file_alone_rebuilds_the_recipes_env_and_evaluation(bc_quick_run):
     """The agent file carries what the env needs: evaluating it with only the file's contents reproduces the
     recipe's k = 2 evaluation (same fixed episodes)."""
     from torchrl_oat.agent import TokenAgent, load_agent
-    from torchrl_oat.evaluation import evaluate_policy
+    from torchrl_oat.evaluation import evaluate_agent
 
     out, _ = bc_quick_run
     agent = load_agent(out)  # a run directory works too
     results = json.loads((out / "results.json").read_text())
     assert isinstance(agent, TokenAgent) and agent.tasks == list(results["expert_success"])
     assert agent.num_exec == results["config"]["num_exec"] and agent.meta["seed"] == results["config"]["seed"]
-    again = evaluate_policy(agent.policy, agent.suite, agent.tasks, tokenizer=agent.tokenizer, num_tokens=2,
-                            episodes_per_task=results["config"]["eval_episodes"], num_exec=agent.num_exec,
-                            num_envs=agent.meta["num_envs"], seed=agent.meta["seed"], progress=False)
+    again = evaluate_agent(agent, prefix=2, episodes_per_task=results["config"]["eval_episodes"],
+                           num_envs=agent.meta["num_envs"], seed=agent.meta["seed"], progress=False)
     assert again["success_by_task"] == results["success_by_prefix_by_task"]["2"]
 
 
@@ -163,7 +163,10 @@ def test_bc_oat_quick_continuous_baseline(tmp_path):
                                                (["--device", "tpu"], "not a torch device name"),
                                                (["--objective", "paper"], "--objective must be default or"),
                                                (["--tokenizer", "oatx", "--objective", "reference"],
-                                                "applies to --tokenizer oat")])
+                                                "applies to --tokenizer oat"),
+                                               (["--tokenizer", "none", "--block-size", "2"],
+                                                "applies to token policies"),
+                                               (["--tokenizer-fields", "levels"], "--tokenizer-fields")])
 def test_bc_oat_rejects_bad_flags(tmp_path, flags, message):
     proc = subprocess.run([sys.executable, "recipes/bc_oat.py", *flags, "--out", str(tmp_path)],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
@@ -182,23 +185,29 @@ def test_benchmark_oat_budget_recipe(mw_demos_dir, tmp_path):
 
 def test_benchmark_latency_recipe(tmp_path):
     out = tmp_path / "latency.json"
-    stdout = run("recipes/benchmark_latency.py", "--rounds", "1", "--repeats", "2", "--out", str(out))
+    stdout = run("recipes/benchmark_latency.py", "--rounds", "1", "--repeats", "2", "--batches", "1", "2",
+                 "--out", str(out))
     results = json.loads(out.read_text())
-    assert set(results["latency_ms"]) == {"oat1", "oat2", "oat4", "oat8", "bin"}
-    assert all(ms > 0 for ms in results["latency_ms"].values()) and results["tokens"] == {"oat": 8, "bin": 128}
-    assert "Bin / OAT8 latency ratio" in stdout
+    assert set(results["latency_ms"]) == {"batch1", "batch2"}
+    names = {"oat1", "oat2", "oat4", "oat8", "oat8-b2", "oat8-b4", "oat8-b8", "faster8", "faster8-b4", "bin"}
+    assert all(set(r) == names for r in results["latency_ms"].values())
+    assert all(ms > 0 for r in results["latency_ms"].values() for ms in r.values())
+    assert results["tokens"] == {"oat": 8, "faster": 8, "bin": 128}
+    assert "Bin / OAT8" in stdout and "OAT8 / BAR" in stdout
 
 
 def test_benchmark_oat_objectives_recipe(tmp_path):
     out = tmp_path / "bench"
     args = ["recipes/benchmark_oat_objectives.py", "--quick", "--seeds", "0", "1", "--tasks", "coffee-pull",
             "--demos-root", str(tmp_path / "demos"), "--out", str(out),
-            "--variants", "reference", "default", "f1:nested_loss=full+one,lr=1e-3", "x:kind=oatx"]
+            "--variants", "reference", "default", "f1:nested_loss=full+one,lr=1e-3", "x:kind=oatx",
+            "fa:kind=faster,dim_groups=((0,1,2),(3,))"]
     printed = run(*args)
     summary = json.loads((out / "results.json").read_text())
     rows = {r["variant"]: r for r in summary["rows"]}
-    assert list(rows) == ["reference", "default", "f1", "x"] and all(r["seeds"] == [0, 1] for r in rows.values())
+    assert list(rows) == ["reference", "default", "f1", "x", "fa"] and all(r["seeds"] == [0, 1] for r in rows.values())
     assert set(rows["f1"]["mse"]) == {"1", "2", "4", "8"} and rows["f1"]["full_max_over_min"] >= 1.0
+    assert set(rows["fa"]["mse"]) == {"4", "8"}, "FASTER reports its whole levels"
     runs = {(r["variant"], r["seed"]): r for r in summary["runs"]}
     assert runs["f1", 0]["model"]["nested_loss"] == "full+one" and runs["f1", 0]["train"]["lr"] == 1e-3
     assert runs["x", 1]["kind"] == "oatx" and len(runs["x", 1]["position_entropy"]) == 8
@@ -249,3 +258,20 @@ def test_benchmark_bc_rejects_unknown_methods(tmp_path):
     proc = subprocess.run([sys.executable, "recipes/benchmark_bc.py", "--tokenizers", "oat", "vq", "--out",
                            str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "unknown --tokenizers ['vq']" in proc.stderr
+
+
+def test_benchmark_bc_block_methods_run_after_their_plain_run(tmp_path):
+    sys.path.insert(0, str(ROOT / "recipes"))
+    try:
+        import benchmark_bc
+    finally:
+        sys.path.pop(0)
+    assert benchmark_bc.split_method("oat@b4") == ("oat", 4) and benchmark_bc.split_method("none@wall") == (
+        "none@wall", 1)
+    assert benchmark_bc.ordered(["oat@b4", "oatx", "oat@b2"]) == ["oat", "oat@b2", "oat@b4", "oatx"]
+    for bad in ("oat@4", "oat@b0", "none@b2"):
+        with pytest.raises(ValueError, match="KIND@bN"):
+            benchmark_bc.split_method(bad)
+    proc = subprocess.run([sys.executable, "recipes/benchmark_bc.py", "--tokenizers", "oat@x", "--out",
+                           str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "KIND@bN" in proc.stderr

@@ -46,8 +46,10 @@ def collect(policy, tok, cfg, batches=1):
     return out
 
 
-def test_collected_log_probs_equal_get_dist_before_the_first_update(tok):
-    policy = small_policy(tok).eval()
+@pytest.mark.parametrize("block_size", [1, 4])
+def test_collected_log_probs_equal_get_dist_before_the_first_update(tok, block_size):
+    """Also under block-wise decoding: RL's ratios start at 1 with b ids per forward pass."""
+    policy = small_policy(tok, block_size=block_size).eval()
     cfg = tiny_cfg()
     batch = collect(policy, tok, cfg)[0]
     dist = policy.get_dist(batch)

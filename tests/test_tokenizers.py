@@ -10,6 +10,7 @@ from torchrl_oat.tokenizers import (
     REGISTRY,
     BinTokenizer,
     ChunkTokenizer,
+    FASTERTokenizer,
     FASTTokenizer,
     OATTokenizer,
     OATxTokenizer,
@@ -19,7 +20,7 @@ from torchrl_oat.tokenizers import (
 from torchrl_oat.tokenizers.fsq import FSQ
 from torchrl_oat.tokenizers.oat import prefix_lengths, prefix_probabilities, register_mask
 
-KINDS = ["oat", "oatx", "quest", "bin", "fast"]
+KINDS = ["oat", "oatx", "quest", "faster", "bin", "fast"]
 
 
 def smooth_chunks(n, horizon, dim, seed=0):
@@ -39,6 +40,12 @@ def make(kind, horizon=32, dim=4, num_tokens=8, **config):
         with torch.no_grad():  # leave the zero-initialised heads: an untrained model would decode zeros
             for p in tok.parameters():
                 p.add_(torch.randn_like(p) * 0.05)
+        return tok
+    if kind == "faster":
+        tok = FASTERTokenizer(norm, horizon, **({"width": 32, "heads": 2, "encoder_depth": 1, "decoder_depth": 1,
+                                                 "patch_steps": 16, "codebook_size": 64} | config))
+        with torch.no_grad():
+            tok.head.weight.normal_(0, 0.05)
         return tok
     if kind == "bin":
         return BinTokenizer(norm, horizon)
@@ -94,7 +101,7 @@ def test_fast_shapes(tok):
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
 def test_total_decodability(tok, data):
-    lengths = range(1, tok.num_tokens + 1) if tok.prefix_decodable or tok.kind == "fast" else [tok.num_tokens]
+    lengths = range(1, tok.num_tokens + 1) if tok.variable_length else tok.prefix_lengths
     k = data.draw(st.sampled_from(list(lengths)))
     ids = torch.tensor(data.draw(st.lists(st.integers(0, tok.vocab_size - 1), min_size=k, max_size=k)))
     chunk = tok.decode(ids[None])
@@ -351,14 +358,15 @@ def test_bad_nested_options_raise():
 def test_decoder_shares_the_constant_first_self_attention(training):
     """The first decoder block's self-attention over the fixed queries is computed once for the whole batch:
     the result (and its gradient) equals running every block on every sample."""
-    tok = make("oat").train(training)
+    tok = make("oat").train(training)  # with prefix queries: one shared first half per query set
     dec = tok.decoder
     slots = torch.randn(5, 8, 32, requires_grad=True)
-    x = dec.queries.expand(5, -1, -1)
+    sets = torch.tensor([0, 7, 7, 3, 0])
+    x = dec.queries + dec.query_offsets[sets]  # [5, H, d]
     for block in dec.blocks:
         x = block(x, mask=dec.mask, context=slots)
     plain = dec.head(dec.norm(x))
-    fast = dec(slots)
+    fast = dec(slots, query_set=sets)
     assert torch.allclose(fast, plain, atol=1e-6)
     (g_plain,) = torch.autograd.grad(plain.square().sum(), slots)
     (g_fast,) = torch.autograd.grad(fast.square().sum(), slots)
@@ -477,3 +485,68 @@ def test_configs_are_dataclasses_whose_defaults_are_the_cpu_defaults(tmp_path):
     assert policy.config["width"] == 32 and policy.config["depth"] == TokenPolicyConfig().depth
     policy.save(tmp_path / "p.pt")
     assert TokenPolicy.load(tmp_path / "p.pt").config == policy.config
+
+
+def test_prefix_queries_start_as_the_plain_decoder_and_tell_prefixes_apart():
+    plain, cond = make("oat", prefix_queries=False), make("oat", prefix_queries=True)
+    offsets = torch.zeros_like(cond.decoder.query_offsets)  # make() perturbed every weight; a new one starts at 0
+    cond.load_state_dict(plain.state_dict() | {"decoder.query_offsets": offsets}, strict=True)
+    ids = plain.encode(smooth_chunks(4, 32, 4))
+    for k in (1, 3, 8):  # zero offsets at initialisation: the same decoder
+        assert torch.allclose(cond.decode(ids[:, :k]), plain.decode(ids[:, :k]), atol=1e-6)
+    with torch.no_grad():
+        cond.decoder.query_offsets[2].normal_()  # the offset of k = 3 only
+    assert not torch.allclose(cond.decode(ids[:, :3]), plain.decode(ids[:, :3]), atol=1e-4)
+    assert torch.allclose(cond.decode(ids), plain.decode(ids), atol=1e-6)
+    with pytest.raises(ValueError, match="query_set"):
+        cond.decoder(torch.randn(2, 8, 32))
+
+
+def test_nested_balance_weights_each_prefix_by_its_batch_error(monkeypatch):
+    """The balanced loss's gradient is that of Σ_i err_i · mean(err) / mean(err | k_i), the weights held
+    constant; its value stays the plain MSE."""
+    x = smooth_chunks(8, 32, 4)
+    keep = torch.tensor([1, 1, 1, 1, 8, 8, 8, 8])
+    grads = {}
+    for balance in (False, True):
+        tok = make("oat", nested_balance=float(balance)).train()
+        monkeypatch.setattr(tok, "training_prefixes", lambda b: keep[None])
+        loss, info = tok.loss(x)
+        loss.backward()
+        grads[balance] = tok.decoder.head.weight.grad.clone()
+        assert info["mse"] == pytest.approx(loss.item(), rel=1e-5)  # the weights average to one
+    tok.zero_grad()
+    err = (tok.reconstruct(tok.latents(x)[0], keep) - x).square().mean(dim=(1, 2))
+    short, full = err[:4].mean().detach(), err[4:].mean().detach()
+    mean = err.mean().detach()
+    weights = torch.cat([(mean / short).expand(4), (mean / full).expand(4)])
+    (err * weights).mean().backward()
+    assert torch.allclose(grads[True], tok.decoder.head.weight.grad, atol=1e-6)
+    assert not torch.allclose(grads[True], grads[False], atol=1e-4)
+
+
+def test_nested_balance_exponent_sharpens_the_weights():
+    err, keep = torch.tensor([4.0, 4.0, 1.0, 1.0]), torch.tensor([1, 1, 8, 8])
+    one = make("oat", nested_balance=1.0).balance_weights(err, keep)
+    two = make("oat", nested_balance=2.0).balance_weights(err, keep)
+    assert torch.allclose(one, torch.tensor([0.625, 0.625, 2.5, 2.5])) and torch.allclose(two, one**2)
+    with pytest.raises(ValueError, match="nested_balance"):
+        make("oat", nested_balance=-1.0)
+
+
+def test_decoder_keeps_its_constant_first_half_until_a_weight_changes():
+    tok = make("oat").eval()
+    ids = tok.encode(smooth_chunks(3, 32, 4))
+    first = tok.decode(ids)
+    assert tok.decoder._first_cache is not None and torch.equal(tok.decode(ids), first)
+    with torch.no_grad():
+        tok.decoder.blocks[0].attn.qkv.weight.mul_(1.5)  # in place, as an optimiser step
+    changed = tok.decode(ids)
+    tok.decoder._first_cache = None  # the plain computation of the changed weights
+    assert torch.allclose(changed, tok.decode(ids), atol=1e-6) and not torch.allclose(changed, first, atol=1e-4)
+    other = make("oat", width=32).eval()
+    with torch.no_grad():
+        other.decoder.blocks[0].attn.qkv.weight.zero_()
+    other.decode(ids)  # caches the first half of other weights
+    other.load_state_dict(tok.state_dict())  # loaded weights (copied in place) are picked up
+    assert torch.allclose(other.decode(ids), changed, atol=1e-6)

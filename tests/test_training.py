@@ -83,3 +83,22 @@ def test_logger_and_evaluation_hooks(tmp_path):
     logged = {p.relative_to(scalars).with_suffix("").as_posix() for p in scalars.rglob("*.csv")}
     assert {"train/loss", "train/lr", "train/steps_per_s", "train/eval_w0", "train/eval_train_seconds"} <= logged
     assert len((scalars / "train" / "loss.csv").read_text().splitlines()) == 4  # every 5 of 20 steps
+
+
+def test_the_ema_copy_keeps_the_models_learned_buffers():
+    """State learned outside the gradient (an EMA codebook kept in a buffer, as FASTER's) reaches the EMA copy."""
+
+    class Counting(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.w = nn.Parameter(torch.zeros(1))
+            self.register_buffer("seen", torch.zeros(1))
+
+        def loss(self, x):
+            self.seen += 1
+            loss = (self.w - x).square().mean()
+            return loss, {"loss": loss.item()}
+
+    model = Counting()
+    ema = fit(model, lambda: torch.ones(4), TrainConfig(steps=7, warmup=1, progress=False))
+    assert model.seen.item() == 7 and ema.module.seen.item() == 7

@@ -36,7 +36,7 @@ _EXPORTS = {
     "torchrl_oat.envs": ["make_env"],
     "torchrl_oat.demos": ["generate_demos", "load_demos"],
     "torchrl_oat.windows": ["DemoWindows"],
-    "torchrl_oat.evaluation": ["evaluate_policy"],
+    "torchrl_oat.evaluation": ["evaluate_agent"],
     "torchrl_oat.rl": ["RLConfig", "finetune"],
     "torchrl_oat.stats": ["success_interval", "mean_interval"],
 }

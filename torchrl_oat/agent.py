@@ -8,6 +8,7 @@ the observation history, and behind one protocol:
 - ``actor(prefix=k)``: a TensorDict module that decides with ``k`` ids (changes nothing in the agent);
 - ``env_transform(...)``: the transform to append to an env (ids → chunk → executed actions);
 - ``make_env(task, ...)``: a ready env for one task (observation history, the transform);
+- ``chunk(decision)``: the chunk a decision stands for (ids decoded, or the raw chunk);
 - ``bc_loss()``, ``horizon``, ``action_dim``, ``obs_horizon``, ``suite``, ``tasks``, ``num_exec``;
 - ``save(path)`` / :func:`load_agent`: one file.
 
@@ -34,14 +35,19 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
+from functools import partial
 from typing import Any
 
+import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase, Transform
 
+from torchrl_oat import keys
 from torchrl_oat.checkpoint import module_from_payload, module_payload, read_payload, write_atomic
 from torchrl_oat.chunk_policy import FILE_FORMAT as CHUNK_POLICY_FORMAT
 from torchrl_oat.chunk_policy import ChunkPolicy
+from torchrl_oat.device import module_device
 from torchrl_oat.policy import FILE_FORMAT as TOKEN_POLICY_FORMAT
 from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.tokenizers.base import ChunkTokenizer
@@ -89,10 +95,9 @@ class Agent:
         if canonical_task(self.suite, task) not in self.tasks:
             raise ValueError(f"task {task!r} is not one of the agent's tasks {self.tasks}")
         self.check_prefix(prefix)
-        return make_eval_env(self.suite, task, tasks=self.tasks, tokenizer=self.tokenizer, horizon=self.horizon,
-                             action_dim=self.action_dim, num_exec=num_exec or self.num_exec,
-                             obs_horizon=self.obs_horizon, num_tokens=prefix, max_steps=max_steps, seed=seed,
-                             reward=reward)
+        transform = partial(self.env_transform, prefix=prefix, num_exec=num_exec, reward=reward)
+        return make_eval_env(self.suite, task, tasks=self.tasks, transform=transform, obs_horizon=self.obs_horizon,
+                             max_steps=max_steps, seed=seed)
 
     def check_prefix(self, prefix: int | None) -> None:
         """Raise unless ``prefix`` is a length this agent can decide with."""
@@ -139,6 +144,11 @@ class TokenAgent(Agent):
         self.check_prefix(prefix)
         return self.policy.with_prefix(prefix)
 
+    def chunk(self, decision: TensorDictBase) -> torch.Tensor:
+        """The chunk ``[*B, H, D]`` (raw units) of a decision the actor wrote: its ids decoded."""
+        ids = decision.get(keys.ACTION_TOKENS_KEY)
+        return self.tokenizer.decode(ids.to(module_device(self.tokenizer)))
+
     def env_transform(self, *, prefix: int | None = None, num_exec: int | None = None,
                       reward: str = "sum") -> Transform:
         """``OATDetokenize``: ids → chunk → the first ``num_exec`` actions executed in one env step."""
@@ -169,6 +179,10 @@ class ChunkAgent(Agent):
     def actor(self, prefix: int | None = None) -> TensorDictModuleBase:
         self.check_prefix(prefix)
         return self.policy
+
+    def chunk(self, decision: TensorDictBase) -> torch.Tensor:
+        """The chunk ``[*B, H, D]`` (raw units) the policy wrote."""
+        return decision.get(keys.ACTION_CHUNK_KEY)
 
     def env_transform(self, *, prefix: int | None = None, num_exec: int | None = None,
                       reward: str = "sum") -> Transform:

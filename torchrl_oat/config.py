@@ -13,10 +13,13 @@ Examples:
     Traceback (most recent call last):
     ...
     ValueError: toy has no config field 'depth'; its fields: width
+    >>> parse_fields("patch_steps=8,levels=3,nested_loss=full+one")
+    {'patch_steps': 8, 'levels': 3, 'nested_loss': 'full+one'}
 """
 
 from __future__ import annotations
 
+import ast
 from dataclasses import fields, replace
 from typing import Any, TypeVar
 
@@ -35,4 +38,32 @@ def make_config(cls: type[C], config: C | None, overrides: dict[str, Any], what:
     return replace(config if config is not None else cls(), **overrides)
 
 
-__all__ = ["make_config"]
+def parse_fields(spec: str) -> dict[str, Any]:
+    """Command-line config overrides ``"field=value,..."`` → a dict; values are Python literals (``8``,
+    ``True``, ``((0, 1), (2,))``) or else bare strings (``full+one``). A tuple value holds commas inside
+    brackets, which do not split items."""
+    items, depth, current = [], 0, ""
+    for ch in spec:
+        if ch in "([{":
+            depth += 1
+        elif ch in ")]}":
+            depth -= 1
+        if ch == "," and depth == 0:
+            items.append(current)
+            current = ""
+        else:
+            current += ch
+    items.append(current)
+    out: dict[str, Any] = {}
+    for item in filter(None, (i.strip() for i in items)):
+        key, eq, raw = item.partition("=")
+        if not eq or not key:
+            raise ValueError(f"{item!r} is not field=value (in {spec!r})")
+        try:
+            out[key] = ast.literal_eval(raw)
+        except (ValueError, SyntaxError):
+            out[key] = raw
+    return out
+
+
+__all__ = ["make_config", "parse_fields"]

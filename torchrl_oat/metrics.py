@@ -34,8 +34,11 @@ def _batched(fn, x: torch.Tensor, batch: int = 2048) -> torch.Tensor:
 
 
 def prefix_lengths_for(tok: ChunkTokenizer, prefixes: Sequence[int] = PREFIXES) -> list[int]:
-    """The prefix lengths to report: ``prefixes`` up to ``K`` for prefix-decodable tokenizers, else none."""
-    return [k for k in prefixes if k <= tok.num_tokens] if tok.prefix_decodable else []
+    """The prefix lengths to report: those of ``prefixes`` the tokenizer decodes, when it decodes more than one
+    length (OAT: 1, 2, 4, 8; FASTER: its whole levels, whatever ``prefixes`` says), else none."""
+    if len(tok.prefix_lengths) == 1:
+        return []
+    return [k for k in prefixes if k in tok.prefix_lengths] if tok.prefix_decodable else list(tok.prefix_lengths)
 
 
 def mse_by_prefix(tok: ChunkTokenizer, x: torch.Tensor, prefixes: Sequence[int] = PREFIXES,
@@ -48,7 +51,7 @@ def mse_by_prefix(tok: ChunkTokenizer, x: torch.Tensor, prefixes: Sequence[int] 
     def mse(recon: torch.Tensor) -> float:
         return ((recon - x)[:, :steps] ** 2).mean().item()
 
-    if not tok.prefix_decodable:
+    if not prefix_lengths_for(tok, prefixes):
         return {"full": mse(_batched(tok.decode_normalized, ids))}
     return {str(k): mse(_batched(tok.decode_normalized, ids[:, :k])) for k in prefix_lengths_for(tok, prefixes)}
 
@@ -83,9 +86,7 @@ def vrr(tok: ChunkTokenizer, x: torch.Tensor, pad: torch.Tensor | None = None, s
 def random_sequences(tok: ChunkTokenizer, samples: int, seed: int = 0) -> list[torch.Tensor]:
     """``samples`` random id sequences, their lengths spread over every decodable length."""
     g = torch.Generator().manual_seed(seed)
-    lengths = range(1, tok.num_tokens + 1) if tok.prefix_decodable or tok.variable_length \
-        else [tok.num_tokens]
-    lengths = list(lengths)
+    lengths = list(range(1, tok.num_tokens + 1) if tok.variable_length else tok.prefix_lengths)
     out = []
     for i in range(samples):
         k = lengths[i % len(lengths)]

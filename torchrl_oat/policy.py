@@ -6,6 +6,11 @@ cross-attention to the memory, GELU feed-forward, an output head tied to the tok
 next id. At inference the ids are sampled one by one with a KV cache: the memory's keys and values are
 projected once per decision and each new token only attends to the cached ones.
 
+Block-wise autoregressive decoding (BAR, ``block_size = b > 1``, fixed-length tokenizers): the ids are
+predicted ``b`` at a time. The input at position ``i`` is the id ``t_{i-b}`` (``BOS`` for the first block) and
+the mask is block-causal, so the ``b`` positions of a block see every id of the earlier blocks and their own
+position embeddings, and are sampled together in one forward pass; ``b = 1`` is the usual next-id model.
+
 Vocabulary: the tokenizer's ``V`` ids, plus an end-of-sequence id ``EOS = V`` for variable-length
 tokenizers (FAST), plus ``BOS``, which is an input only — the head never scores it, so it is never emitted.
 A variable-length sequence ends at ``EOS``; the ids after it are written as the tokenizer's ``PAD`` (-1).
@@ -46,7 +51,7 @@ from torchrl_oat.checkpoint import load_module, save_module
 from torchrl_oat.config import make_config
 from torchrl_oat.keys import PAD
 from torchrl_oat.normalize import ActionNormalizer
-from torchrl_oat.transformer import Block, additive, causal_mask, ff_width
+from torchrl_oat.transformer import Block, additive, block_causal_mask, ff_width
 from torchrl_oat.wrapper import Wrapper
 
 TOKEN_LOG_PROB_KEY = ("vla_action", "token_log_prob")
@@ -125,8 +130,12 @@ class TokenPolicyConfig:
     """Sampling temperature."""
     top_k: int = 10
     """Sample among the ``top_k`` best ids (0: the whole vocabulary)."""
+    block_size: int = 1
+    """``b``: ids predicted per forward pass (BAR); divides ``K``; 1 for variable-length tokenizers."""
 
     def __post_init__(self):
+        if self.block_size < 1:
+            raise ValueError(f"block_size must be >= 1, got {self.block_size}")
         if self.temperature <= 0:
             raise ValueError(f"temperature must be > 0, got {self.temperature}")
         if self.width % self.heads:
@@ -168,6 +177,12 @@ class TokenPolicy(TensorDictModuleBase):
         self.in_keys = [keys.OBS_HISTORY, keys.TASK]
         self.out_keys = [keys.ACTION_TOKENS_KEY, TOKEN_LOG_PROB_KEY, LOG_PROB_KEY]
         self.num_tokens, self.obs_horizon, self.temperature, self.top_k = num_tokens, obs_horizon, temperature, top_k
+        self.block_size = cfg.block_size
+        if num_tokens % cfg.block_size:
+            raise ValueError(f"block_size {cfg.block_size} does not divide num_tokens {num_tokens}")
+        if variable_length and cfg.block_size > 1:
+            raise ValueError("block-wise decoding (block_size > 1) needs a fixed-length tokenizer: a variable-length "
+                             "sequence ends at an EOS the ids after it would not see")
         self.eos = vocab_size if variable_length else None
         self.num_outputs = vocab_size + int(variable_length)  # ids the head scores
         self.bos = self.num_outputs  # input only
@@ -182,7 +197,8 @@ class TokenPolicy(TensorDictModuleBase):
         self.memory_kv = nn.Linear(width, 2 * depth * width)  # every layer's cross keys/values in one matmul
         self.norm = nn.LayerNorm(width)
         nn.init.normal_(self.embed.weight, std=0.02)
-        self.register_buffer("causal", additive(causal_mask(num_tokens)), persistent=False)  # [K, K] additive
+        # [K, K] additive: causal, or block-causal for BAR
+        self.register_buffer("causal", additive(block_causal_mask(num_tokens, cfg.block_size)), persistent=False)
 
     # -- pieces --------------------------------------------------------------------------------------
     def _memory(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -197,13 +213,15 @@ class TokenPolicy(TensorDictModuleBase):
         kv = self.memory_kv(memory).view(B, M, 2, len(self.blocks), h, d // h)
         return kv.permute(2, 3, 0, 4, 1, 5).unbind(0)  # 2 x [L, B, h, To, d/h]
 
-    def _head(self, x: torch.Tensor) -> torch.Tensor:
-        """Final hidden states ``[B, T, d]`` → raw logits ``[B, T, V_out]`` (tied to the token embedding)."""
-        return F.linear(self.norm(x), self.embed.weight[: self.num_outputs])
+    def _head(self, x: torch.Tensor, head: torch.Tensor | None = None) -> torch.Tensor:
+        """Final hidden states ``[B, T, d]`` → raw logits ``[B, T, V_out]`` (tied to the token embedding;
+        ``head``: its first ``V_out`` rows, if sliced already)."""
+        return F.linear(self.norm(x), self.embed.weight[: self.num_outputs] if head is None else head)
 
-    def _logits(self, x: torch.Tensor) -> torch.Tensor:
+    def _logits(self, x: torch.Tensor, head: torch.Tensor | None = None) -> torch.Tensor:
         """Final hidden states ``[B, T, d]`` → temperature-scaled logits ``[B, T, V_out]``."""
-        return self._head(x) / self.temperature
+        logits = self._head(x, head)
+        return logits if self.temperature == 1.0 else logits / self.temperature
 
     def _truncate(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The ``top_k`` best logits and their ids (``None``: the whole vocabulary)."""
@@ -212,9 +230,10 @@ class TokenPolicy(TensorDictModuleBase):
         return logits, None
 
     def _inputs(self, ids: torch.Tensor) -> torch.Tensor:
-        """Stored ids ``[B, k]`` → decoder inputs ``[BOS, t1 .. t_{k-1}]`` ``[B, k]`` (PAD read as EOS)."""
+        """Stored ids ``[B, k]`` → decoder inputs ``[BOS x b, t1 .. t_{k-b}]`` ``[B, k]`` (PAD read as EOS)."""
         ids = torch.where(ids == PAD, self.eos if self.eos is not None else 0, ids)
-        return torch.cat([torch.full_like(ids[:, :1], self.bos), ids[:, :-1]], dim=1)
+        b = min(self.block_size, ids.shape[1])
+        return torch.cat([torch.full_like(ids[:, :b], self.bos), ids[:, : ids.shape[1] - b]], dim=1)
 
     def teacher_forced(self, td: TensorDictBase, ids: torch.Tensor | None = None) -> torch.Tensor:
         """Raw logits ``[*B, k, V_out]`` (no temperature, no top-k: what BC trains) for the ids at
@@ -247,10 +266,14 @@ class TokenPolicy(TensorDictModuleBase):
 
     # -- sampling ------------------------------------------------------------------------------------
     def _pick(self, logits: torch.Tensor, greedy: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        """Logits ``[B, V_out]`` → (ids ``[B]``, their log-probabilities ``[B]``) under the top-k truncation."""
+        """Logits ``[B, n, V_out]`` → (ids ``[B, n]``, their log-probabilities ``[B, n]``) under the top-k
+        truncation."""
         values, index = self._truncate(logits.float())
         logp = values.log_softmax(-1)
-        choice = logp.argmax(-1, keepdim=True) if greedy else torch.multinomial(logp.exp(), 1)  # [B, 1]
+        if greedy:
+            choice = logp.argmax(-1, keepdim=True)  # [B, n, 1]
+        else:
+            choice = torch.multinomial(logp.exp().flatten(0, -2), 1).view(*logp.shape[:-1], 1)
         ids = choice if index is None else index.gather(-1, choice)
         return ids.squeeze(-1), logp.gather(-1, choice).squeeze(-1)
 
@@ -271,32 +294,36 @@ class TokenPolicy(TensorDictModuleBase):
         if greedy is None:
             greedy = exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE)
         mk, mv = self._memory(td)
-        B, d, h = mk.shape[1], self.pos.shape[-1], self.blocks[0].heads
+        B, d, h, b = mk.shape[1], self.pos.shape[-1], self.blocks[0].heads, self.block_size
         device = mk.device
         ids = torch.full((B, k), PAD, dtype=torch.long, device=device)
         logps = torch.zeros(B, k, device=device)
         ended = torch.zeros(B, dtype=torch.bool, device=device)
-        x = self.embed.weight[self.bos].expand(B, 1, d) + self.pos[:1]  # [B, 1, d]
+        x = self.embed.weight[self.bos].expand(B, min(b, k), d) + self.pos[: min(b, k)]  # [B, n, d]: the 1st block
         cache = x.new_empty(len(self.blocks), 2, B, h, k, d // h) if use_cache else None
         weights = [block.step_weights() for block in self.blocks] if use_cache else None
-        for i in range(k):
+        head = self.embed.weight[: self.num_outputs]  # gathered once per decision, as the blocks' weights
+        for i in range(0, k, b):  # one forward pass per block of n = min(b, k - i) ids at i..i+n-1
+            n = min(b, k - i)
             if use_cache:
                 for j, block in enumerate(self.blocks):
                     x = block.step(x, cache[j], i, (mk[j], mv[j]), weights[j])
             else:
-                prefix = torch.cat([torch.full((B, 1), self.bos, device=device), ids[:, :i].clamp_min(0)], dim=1)
-                x = self.embed(prefix) + self.pos[: i + 1]  # [B, i + 1, d]
+                x = self.embed(self._inputs(ids[:, : i + n].clamp_min(0))) + self.pos[: i + n]  # [B, i + n, d]
                 for j, block in enumerate(self.blocks):
-                    x = block(x, mask=self.causal[: i + 1, : i + 1], context_kv=(mk[j], mv[j]))
-            tok, logp = self._pick(self._logits(x[:, -1]), greedy)
-            ids[:, i] = torch.where(ended, PAD, tok)
-            logps[:, i] = torch.where(ended, 0.0, logp)
-            if self.eos is not None:
-                ended = ended | (tok == self.eos)
+                    x = block(x, mask=self.causal[: i + n, : i + n], context_kv=(mk[j], mv[j]))
+            tok, logp = self._pick(self._logits(x[:, -n:], head), greedy)  # [B, n]
+            if self.eos is None:  # fixed length: no sequence ends early
+                ids[:, i : i + n], logps[:, i : i + n] = tok, logp
+            else:  # b = 1
+                ids[:, i : i + n] = torch.where(ended[:, None], PAD, tok)
+                logps[:, i : i + n] = torch.where(ended[:, None], 0.0, logp)
+                ended = ended | (tok[:, 0] == self.eos)
                 if ended.all():
                     break
-            if use_cache and i + 1 < k:
-                x = self.embed(tok)[:, None] + self.pos[i + 1]  # [B, 1, d]
+            if use_cache and i + n < k:  # the next block's inputs: this block's ids
+                m = min(b, k - i - n)
+                x = self.embed(tok[:, :m]) + self.pos[i + n : i + n + m]  # [B, m, d]
         if self.eos is not None:
             ids = ids.masked_fill(ids == self.eos, PAD)  # the tokenizer's own end marker
         return ids, logps

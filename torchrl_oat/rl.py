@@ -63,7 +63,7 @@ from torchrl_oat.evaluation import make_eval_env
 from torchrl_oat.objectives import TokenPPOLoss
 from torchrl_oat.policy import PrefixActor, TokenPolicy
 from torchrl_oat.tokenizers.base import ChunkTokenizer
-from torchrl_oat.transforms import REWARDS
+from torchrl_oat.transforms import REWARDS, OATDetokenize
 
 ALGOS = ("grpo", "ppo")
 RL_SEED = 2_000_003
@@ -147,10 +147,11 @@ def rollout_env(policy: TokenPolicy, tokenizer: ChunkTokenizer, suite: str, task
     seed streams, so a resumed run does not replay the episodes it has seen."""
     size = cfg.group_size if cfg.algo == "grpo" else 1
     task_set = list(tasks) if task_set is None else list(task_set)
-    factories = [partial(make_eval_env, suite, tasks[g % len(tasks)], tasks=task_set, tokenizer=tokenizer,
-                         horizon=tokenizer.horizon, action_dim=tokenizer.action_dim, num_exec=cfg.num_exec,
-                         obs_horizon=policy.obs_horizon, num_tokens=cfg.num_tokens, max_steps=cfg.max_steps,
-                         reward=cfg.reward, seed=episode_seed(RL_SEED + seed, g, start))
+    transform = partial(OATDetokenize, tokenizer, num_exec=cfg.num_exec, num_tokens=cfg.num_tokens,
+                        reward=cfg.reward)
+    factories = [partial(make_eval_env, suite, tasks[g % len(tasks)], tasks=task_set, transform=transform,
+                         obs_horizon=policy.obs_horizon, max_steps=cfg.max_steps,
+                         seed=episode_seed(RL_SEED + seed, g, start))
                  for g in range(cfg.num_envs // size) for _ in range(size)]
     if cfg.parallel:
         return ParallelEnv(len(factories), factories, mp_start_method="fork")
@@ -208,9 +209,9 @@ def finetune(
     if not set(task_list) <= set(task_set):
         raise ValueError(f"tasks {task_list} are not all in the policy's task set {task_set}")
     k = cfg.num_tokens or policy.num_tokens
-    if not 1 <= k <= policy.num_tokens or (k != tokenizer.num_tokens and not tokenizer.prefix_decodable):
+    if not 1 <= k <= policy.num_tokens or k not in tokenizer.prefix_lengths:
         raise ValueError(f"num_tokens={k}: the policy writes 1..{policy.num_tokens} ids and {tokenizer.kind} "
-                         f"decodes {'any prefix' if tokenizer.prefix_decodable else f'exactly {tokenizer.num_tokens}'}")
+                         f"decodes {'any prefix' if tokenizer.prefix_decodable else list(tokenizer.prefix_lengths)}")
     policy.eval()  # no dropout: the recorded log-probs are the ones get_dist recomputes
     device = module_device(policy)  # the policy acts and learns there; the envs (and decoding) stay on the CPU
     reference = copy.deepcopy(policy).requires_grad_(False) if cfg.kl_coef > 0 else None

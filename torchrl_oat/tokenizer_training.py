@@ -18,15 +18,17 @@ from torchrl_oat.device import resolve_device
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import ChunkTokenizer
 from torchrl_oat.tokenizers.factory import build_tokenizer
+from torchrl_oat.tokenizers.faster import DIM_GROUPS
 from torchrl_oat.training import TrainConfig, ema_model, fit
 from torchrl_oat.windows import DemoWindows
 
 # Sized for at most 5 minutes on a 2-core CPU: many small steps at a high peak lr train further per CPU
 # minute than the reference's batch 256 at lr 5e-5 (which needs ~250k GPU steps).
 TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
-    "oat": {"steps": 2400, "lr": 3e-3, "warmup": 50},
-    "oatx": {"steps": 2400, "lr": 3e-3, "warmup": 50},
+    "oat": {"steps": 3600, "lr": 3e-3, "warmup": 50},  # a 2-layer decoder: 1.6x the steps of 4 layers per minute
+    "oatx": {"steps": 3600, "lr": 3e-3, "warmup": 50},
     "quest": {"steps": 2400, "lr": 3e-3, "warmup": 50, "weight_decay": 1e-4},
+    "faster": {"steps": 2400, "lr": 3e-3, "warmup": 50},
 }
 BATCH_SIZE = 64
 
@@ -34,6 +36,12 @@ BATCH_SIZE = 64
 def train_config(kind: str, **overrides) -> TrainConfig:
     """The default :class:`TrainConfig` of a learned ``kind``, updated by ``overrides``."""
     return TrainConfig(**{**TRAIN_DEFAULTS.get(kind, {}), **overrides})
+
+
+def suite_fields(kind: str, suite: str | None) -> dict[str, Any]:
+    """The config fields a ``kind`` takes from the demos' suite: FASTER's ``dim_groups`` (patches by physical
+    meaning, :data:`~torchrl_oat.tokenizers.faster.DIM_GROUPS`); nothing for the other kinds."""
+    return {"dim_groups": DIM_GROUPS[suite]} if kind == "faster" and suite in DIM_GROUPS else {}
 
 
 def train_tokenizer(
@@ -59,8 +67,10 @@ def train_tokenizer(
         batch_size: chunks per training step.
         checkpoint, resume, logger, evaluate, eval_every: see :func:`torchrl_oat.training.fit`.
         device: where a learned tokenizer trains (and is returned); Bin and FAST stay on the CPU.
-        **model_overrides: tokenizer constructor arguments (``width``, ``num_tokens``...).
+        **model_overrides: tokenizer constructor arguments (``width``, ``num_tokens``...); FASTER's
+            ``dim_groups`` defaults to the demos' suite's (:data:`~torchrl_oat.tokenizers.faster.DIM_GROUPS`).
     """
+    model_overrides = suite_fields(kind, windows.suite) | model_overrides
     normalizer = ActionNormalizer.fit(windows.train_actions)  # stays on the CPU with the demo buffers
     tok = build_tokenizer(kind, copy.deepcopy(normalizer), windows.horizon, **model_overrides)
     tok.fit(normalizer.normalize(windows.train[keys.ACTION_CHUNK_KEY]))

@@ -179,6 +179,7 @@ def fit(
         optimizer.step()
         schedule.step()
         ema.update_parameters(model)
+        copy_buffers(model, ema.module)
         step += 1
         window_steps += 1
         elapsed += time.perf_counter() - tick
@@ -220,6 +221,15 @@ def _log_eval(evaluate, ema: AveragedModel, logger, prefix: str, step: int, elap
     if logger is not None:
         for k, v in {**figures, "train_seconds": elapsed}.items():
             logger.log_scalar(f"{prefix}/eval_{k}", v, step=step)
+
+
+@torch.no_grad()
+def copy_buffers(source: nn.Module, target: nn.Module) -> None:
+    """The model's buffers into its EMA copy: ``AveragedModel`` averages parameters only and would keep the
+    buffers it was built with — learned state kept in buffers (FASTER's EMA codebooks) would stay at its
+    initial values; constant buffers (masks, embeddings, statistics) copy to themselves."""
+    for mine, theirs in zip(target.buffers(), source.buffers(), strict=True):
+        mine.copy_(theirs)
 
 
 def ema_model(ema: AveragedModel) -> nn.Module:

@@ -189,29 +189,56 @@ class Block(nn.Module):
     def step(self, x: torch.Tensor, cache: torch.Tensor, pos: int,
              context_kv: tuple[torch.Tensor, torch.Tensor] | None = None,
              weights: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
-        """One new position ``x [B, 1, d]`` at index ``pos`` under a causal mask: writes its keys/values into
-        ``cache [2, B, h, L, d/h]`` and attends to positions ``0..pos``; equals row ``pos`` of :meth:`forward`
-        with a causal mask (inference: no dropout). ``weights``: :meth:`step_weights`, if gathered already."""
-        B, _, d = x.shape
-        h = self.heads
+        """``n`` new positions ``x [B, n, d]`` at indices ``pos..pos+n-1``: writes their keys/values into
+        ``cache [2, B, h, L, d/h]`` and attends to positions ``0..pos+n-1`` (each other included); equals those
+        rows of :meth:`forward` under a causal mask for ``n = 1``, under :func:`block_causal_mask` for blocks
+        of ``n`` (inference: no dropout). ``weights``: :meth:`step_weights`, if gathered already."""
+        B, n, d = x.shape
+        h, e = self.heads, d // self.heads
         n1w, n1b, qkvw, qkvb, ow, ob, n2w, n2b, f1w, f1b, f2w, f2b, *cross = weights or self.step_weights()
-        q, k, v = F.linear(F.layer_norm(x, (d,), n1w, n1b), qkvw, qkvb).view(B, 3, h, 1, d // h).unbind(1)
-        cache[0, :, :, pos : pos + 1] = k  # q, k, v: [B, h, 1, d/h]
-        cache[1, :, :, pos : pos + 1] = v
-        y = F.scaled_dot_product_attention(q, cache[0, :, :, : pos + 1], cache[1, :, :, : pos + 1])  # [B, h, 1, d/h]
-        x = x + F.linear(y.view(B, 1, d), ow, ob)  # one position: [B, h, 1, e] is [B, 1, d]
+        qkv = F.linear(F.layer_norm(x, (d,), n1w, n1b), qkvw, qkvb)
+        if n == 1:  # one position: [B, 3d] is [B, 3, h, 1, e] without a permute (batch-1 decisions are op-bound)
+            q, k, v = qkv.view(B, 3, h, 1, e).unbind(1)
+        else:
+            q, k, v = qkv.view(B, n, 3, h, e).permute(2, 0, 3, 1, 4)  # 3 x [B, h, n, e]
+        cache[0, :, :, pos : pos + n] = k
+        cache[1, :, :, pos : pos + n] = v
+        y = F.scaled_dot_product_attention(q, cache[0, :, :, : pos + n], cache[1, :, :, : pos + n])  # [B, h, n, e]
+        x = x + F.linear(_merge_heads(y), ow, ob)
         if cross:
             nxw, nxb, cqw, cqb, cow, cob = cross
-            q = F.linear(F.layer_norm(x, (d,), nxw, nxb), cqw, cqb).view(B, h, 1, d // h)
+            q = F.linear(F.layer_norm(x, (d,), nxw, nxb), cqw, cqb)
+            q = q.view(B, h, 1, e) if n == 1 else q.view(B, n, h, e).transpose(1, 2)
             mk, mv = context_kv
-            x = x + F.linear(F.scaled_dot_product_attention(q, mk, mv).view(B, 1, d), cow, cob)
+            x = x + F.linear(_merge_heads(F.scaled_dot_product_attention(q, mk, mv)), cow, cob)
         y = F.linear(F.layer_norm(x, (d,), n2w, n2b), f1w, f1b)
         return x + F.linear(F.gelu(y, approximate=self.gelu), f2w, f2b)
+
+
+def _merge_heads(y: torch.Tensor) -> torch.Tensor:
+    """``[B, h, n, e]`` → ``[B, n, h·e]`` (for ``n = 1`` a view)."""
+    B, h, n, e = y.shape
+    return y.view(B, 1, h * e) if n == 1 else y.transpose(1, 2).reshape(B, n, h * e)
 
 
 def causal_mask(length: int) -> torch.Tensor:
     """``[length, length]`` boolean mask: position i attends to 0..i."""
     return torch.ones(length, length, dtype=torch.bool).tril()
+
+
+def block_causal_mask(length: int, block: int) -> torch.Tensor:
+    """``[length, length]`` boolean mask: position i attends to every position of its own block and of the
+    blocks before it (blocks of ``block`` positions; ``block = 1`` is :func:`causal_mask`).
+
+    Examples:
+        >>> block_causal_mask(4, 2).int()
+        tensor([[1, 1, 0, 0],
+                [1, 1, 0, 0],
+                [1, 1, 1, 1],
+                [1, 1, 1, 1]], dtype=torch.int32)
+    """
+    index = torch.arange(length) // block
+    return index[None, :] <= index[:, None]
 
 
 def additive(mask: torch.Tensor) -> torch.Tensor:
@@ -222,16 +249,19 @@ def additive(mask: torch.Tensor) -> torch.Tensor:
 class ChunkDecoder(nn.Module):
     """``H`` fixed sin/cos time queries, causal among themselves, cross-attending to ``K`` latent slots.
 
-    Shared by OAT (whose slots may be masked by nested dropout) and QueST.
+    Shared by OAT (whose slots may be masked by nested dropout) and QueST. With ``query_sets = n > 0`` the
+    queries also get one of ``n`` learned offsets (zero at initialisation), chosen per sample by
+    ``query_set [B]``: OAT tells its decoder how many slots a sample keeps this way.
 
     Shape:
         - slots: ``[B, K, d]`` → chunk ``[B, H, D]``.
     """
 
     def __init__(self, horizon: int, action_dim: int, dim: int, depth: int, heads: int, ff_dim: int,
-                 dropout: float = 0.0):
+                 dropout: float = 0.0, query_sets: int = 0):
         super().__init__()
         self.register_buffer("queries", sincos(horizon, dim), persistent=False)  # [H, d]
+        self.query_offsets = nn.Parameter(torch.zeros(query_sets, 1, dim)) if query_sets else None  # [n, 1, d]
         self.register_buffer("mask", additive(causal_mask(horizon)), persistent=False)
         self.blocks = nn.ModuleList(Block(dim, heads, ff_dim, dropout, cross=True) for _ in range(depth))
         self.norm = nn.LayerNorm(dim)
@@ -239,18 +269,47 @@ class ChunkDecoder(nn.Module):
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
-    def forward(self, slots: torch.Tensor, context_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """``context_mask``: additive, broadcast to ``[B, heads, H, K]`` (e.g. ``[B, 1, 1, K]``: hidden slots)."""
+    def forward(self, slots: torch.Tensor, context_mask: torch.Tensor | None = None,
+                query_set: torch.Tensor | None = None) -> torch.Tensor:
+        """``context_mask``: additive, broadcast to ``[B, heads, H, K]`` (e.g. ``[B, 1, 1, K]``: hidden slots);
+        ``query_set``: long ``[B]`` in ``[0, query_sets)``, required when the decoder has query sets."""
         B = slots.shape[0]
         first, *rest = self.blocks
+        queries = self.queries[None]  # [1, H, d]
+        if self.query_offsets is not None:
+            if query_set is None:
+                raise ValueError("this decoder has query sets: pass query_set [B]")
+            queries = queries + self.query_offsets  # [n, H, d]
+        else:
+            query_set = None
         if first.drop.p and self.training:  # dropout differs per sample: no shared first half
-            x = first.self_attend(self.queries.expand(B, -1, -1), self.mask)  # [B, H, d]
-        else:  # the queries are constants, so the first self-attention is the same for every sample
-            x = first.self_attend(self.queries[None], self.mask).expand(B, -1, -1)  # [B, H, d]
+            x = queries.expand(B, -1, -1) if query_set is None else queries[query_set]
+            x = first.self_attend(x, self.mask)  # [B, H, d]
+        else:  # the queries are constants, so the first self-attention is shared by the samples of one set
+            x = self._first_half(queries)  # [1 or n, H, d]
+            x = x.expand(B, -1, -1) if query_set is None else x[query_set]  # [B, H, d]
         x = first.attend_context(x, context=slots, context_mask=context_mask)
         for block in rest:
             x = block(x, mask=self.mask, context=slots, context_mask=context_mask)
         return self.head(self.norm(x))  # [B, H, D]
+
+
+    def _first_half(self, queries: torch.Tensor) -> torch.Tensor:
+        """The first block's self-attention over the constant queries ``[n, H, d]``. Without gradients it is
+        computed once and kept until a weight it reads changes (an optimiser step, a ``load_state_dict``): at
+        batch 1 it is a quarter of a decode."""
+        first = self.blocks[0]
+        if torch.is_grad_enabled():
+            return first.self_attend(queries, self.mask)
+        reads = [*first.norm1.parameters(), *first.attn.parameters(), self.queries]
+        if self.query_offsets is not None:
+            reads.append(self.query_offsets)
+        key = (queries.dtype, queries.device, *((t.data_ptr(), t._version) for t in reads))
+        cached = getattr(self, "_first_cache", None)
+        if cached is None or cached[0] != key:
+            cached = (key, first.self_attend(queries, self.mask))
+            self._first_cache = cached
+        return cached[1]
 
 
 def ff_width(dim: int) -> int:
@@ -258,5 +317,5 @@ def ff_width(dim: int) -> int:
     return 4 * dim
 
 
-__all__ = ["SHORT_KEYS", "Attention", "Block", "ChunkDecoder", "RowDropout", "additive", "attend", "causal_mask",
-           "ff_width", "sincos"]
+__all__ = ["SHORT_KEYS", "Attention", "Block", "ChunkDecoder", "RowDropout", "additive", "attend",
+           "block_causal_mask", "causal_mask", "ff_width", "sincos"]

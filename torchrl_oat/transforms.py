@@ -244,10 +244,11 @@ class OATDetokenize(ExecuteChunk):
         super().__init__(tokenizer.horizon, tokenizer.action_dim, num_exec=num_exec, reward=reward,
                          chunk_key=tokens_key, action_key=action_key)
         num_tokens = tokenizer.num_tokens if num_tokens is None else num_tokens
-        if num_tokens != tokenizer.num_tokens and not (tokenizer.prefix_decodable and 1 <= num_tokens):
-            raise ValueError(f"num_tokens={num_tokens}: {tokenizer.kind} takes exactly {tokenizer.num_tokens} ids")
         if num_tokens > tokenizer.num_tokens:
             raise ValueError(f"num_tokens={num_tokens} exceeds the tokenizer's K={tokenizer.num_tokens}")
+        if num_tokens not in tokenizer.prefix_lengths:
+            raise ValueError(f"num_tokens={num_tokens}: {tokenizer.kind} takes "
+                             f"{' or '.join(map(str, tokenizer.prefix_lengths))} ids")
         self.tokenizer, self.tokens_key, self.chunk_key, self.num_tokens = tokenizer, tokens_key, chunk_key, num_tokens
         self.report_key = chunk_key
 

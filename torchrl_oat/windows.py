@@ -105,12 +105,15 @@ class DemoWindows:
 
     Attributes:
         train, val: the windows of the train and validation episodes (TensorDicts ``[N_split]``).
+        suite: the simulator suite of the demos (their ``meta["suite"]``).
         train_actions: the raw actions of the train episodes ``[N_train, D]`` (to fit normalisers on).
     """
 
     def __init__(self, demos: Demos, *, obs_horizon: int = 2, horizon: int = 32, val_fraction: float = 0.1,
                  seed: int = 0):
         self.obs_horizon, self.horizon = obs_horizon, horizon
+        self.suite: str | None = demos.meta.get("suite")
+        """The simulator suite the demos come from (``None`` if the demos do not say)."""
         self.train_episodes, self.val_episodes = split_episodes(demos.data, val_fraction=val_fraction, seed=seed)
         windows = make_windows(demos.data, obs_horizon=obs_horizon, horizon=horizon)
         in_train = torch.isin(windows[keys.EPISODE], torch.tensor(self.train_episodes))

@@ -1,4 +1,4 @@
-"""``ChunkTokenizer``: the one interface every action tokenizer (OAT, OAT×, QueST, Bin, FAST) implements.
+"""``ChunkTokenizer``: the one interface every action tokenizer (OAT, OAT×, QueST, FASTER, Bin, FAST) implements.
 
 A tokenizer maps raw action chunks ``[*B, H, D]`` to ids ``[*B, K]`` (long) and back. The action normaliser
 lives inside it, so both ends speak raw action units; ``encode_normalized`` / ``decode_normalized`` work in
@@ -76,6 +76,12 @@ class ChunkTokenizer(nn.Module):
         """``V``: ids lie in ``[0, V)``."""
         raise NotImplementedError
 
+    @property
+    def prefix_lengths(self) -> tuple[int, ...]:
+        """The id counts a decode takes: ``1..K`` for a prefix-decodable tokenizer, else ``(K,)`` (FASTER: whole
+        quantization levels)."""
+        return tuple(range(1, self.num_tokens + 1)) if self.prefix_decodable else (self.num_tokens,)
+
     # -- checks --------------------------------------------------------------------------------------
     def check_chunk(self, chunk: torch.Tensor) -> None:
         """Raise ``ValueError`` unless ``chunk`` is a finite float tensor ``[*B, H, D]``."""
@@ -89,15 +95,15 @@ class ChunkTokenizer(nn.Module):
             raise ValueError("chunk contains NaN/inf")
 
     def check_prefix(self, prefix: int | None) -> None:
-        """Raise ``ValueError`` unless a decision may use ``prefix`` ids (``None``: all ``K``): any
-        ``1 <= k <= K`` for a prefix-decodable tokenizer, else exactly ``K``."""
-        if prefix is None:
+        """Raise ``ValueError`` unless a decision may use ``prefix`` ids (``None``: all ``K``): one of
+        :attr:`prefix_lengths`."""
+        if prefix is None or prefix in self.prefix_lengths:
             return
         if self.prefix_decodable:
-            if not 1 <= prefix <= self.num_tokens:
-                raise ValueError(f"a prefix must hold 1 to {self.num_tokens} ids, got {prefix}")
-        elif prefix != self.num_tokens:
+            raise ValueError(f"a prefix must hold 1 to {self.num_tokens} ids, got {prefix}")
+        if len(self.prefix_lengths) == 1:
             raise ValueError(f"{self.kind} decodes exactly {self.num_tokens} ids (not prefix-decodable), got {prefix}")
+        raise ValueError(f"{self.kind} decodes {list(self.prefix_lengths)} ids (whole levels), got {prefix}")
 
     def check_ids(self, ids: torch.Tensor) -> None:
         """Raise ``ValueError`` unless ``ids`` is an integer tensor ``[*B, k]`` with a valid ``k`` and values."""

@@ -16,7 +16,7 @@ from __future__ import annotations
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import REGISTRY, ChunkTokenizer
 
-KINDS = ("oat", "oatx", "quest", "bin", "fast")
+KINDS = ("oat", "oatx", "quest", "faster", "bin", "fast")
 
 
 def build_tokenizer(kind: str, normalizer: ActionNormalizer, horizon: int, **overrides) -> ChunkTokenizer:

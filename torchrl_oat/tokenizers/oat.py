@@ -10,8 +10,9 @@ among themselves, cross-attend to them. Nested dropout keeps a prefix of ``k`` s
 one learned mask vector, so early tokens carry the coarse structure and any prefix decodes. Decoding ``k < K``
 ids does the same.
 
-The nested-dropout objective has six knobs (the reference's: ``pow2``, power 0, ``"one"``, encoder factor 1,
-``"token"``, no warm-up):
+The nested-dropout objective has eight knobs (the reference's: ``pow2``, power 0, ``"one"``, encoder factor 1,
+``"token"``, no warm-up, no prefix queries, balance 0; the package default adds the warm-up, prefix queries and
+balance 2):
 
 - ``nested_mode``: the prefix lengths drawn from, {1, 2, 4, ..., K} (``"pow2"``) or 1..K (``"uniform"``);
 - ``nested_power``: ``P(k) ∝ k ** power`` over them (0: uniform; larger values favour the full length);
@@ -25,7 +26,10 @@ The nested-dropout objective has six knobs (the reference's: ``pow2``, power 0, 
   vector; ``"attention"`` removes it from the decoder's cross-attention, so a prefix is decoded from exactly its
   ``k`` slots and the full length sees no mask vectors;
 - ``nested_warmup``: the share of the training run trained as OAT× (every sample at the full length) before
-  nested dropout switches on — a curriculum. The fit loop reports progress through :meth:`set_progress`.
+  nested dropout switches on — a curriculum. The fit loop reports progress through :meth:`set_progress`;
+- ``prefix_queries``: the decoder's time queries get a learned offset per kept-prefix length;
+- ``nested_balance``: ``γ``, each sample's squared error weighted by ``(mse / mse_k) ** γ`` (batch means) — with
+  the plain loss the short prefixes' large errors dominate the gradient and the full length trains slowly.
 
 Examples:
     >>> import torch
@@ -100,7 +104,8 @@ def prefix_probabilities(lengths: torch.Tensor, power: float) -> torch.Tensor:
 @dataclass(frozen=True)
 class OATConfig:
     """OAT's hyper-parameters. The defaults are the CPU defaults the recipes use; the paper's architecture is
-    the same except ``width=256`` and ``dropout=0.1``, and its objective is :data:`OAT_REFERENCE` (no warm-up)."""
+    the same except ``width=256``, ``decoder_depth=4`` and ``dropout=0.1``, and its objective is
+    :data:`OAT_REFERENCE` (no warm-up, no balance, no prefix queries)."""
 
     num_tokens: int = 8
     """``K`` registers."""
@@ -110,8 +115,9 @@ class OATConfig:
     """Model width ``d`` (the paper: 256; 128 trains furthest in a few CPU minutes)."""
     encoder_depth: int = 2
     """Encoder layers."""
-    decoder_depth: int = 4
-    """Decoder layers."""
+    decoder_depth: int = 2
+    """Decoder layers (the paper: 4; 2 layers take 1.6x the steps in the same CPU time and reach a lower MSE
+    there, docs/tokenizers.md)."""
     heads: int = 4
     """Attention heads."""
     dropout: float = 0.0
@@ -132,6 +138,15 @@ class OATConfig:
     """Share of the training run (in [0, 1)) trained as OAT× before nested dropout switches on (the reference:
     0). Over three seeds at the CPU budget, 1/3 gives a ~12% lower k = 8 MSE than 0, and a 10-20% higher k = 1
     and 2 MSE (docs/tokenizers.md)."""
+    prefix_queries: bool = True
+    """Give the decoder's time queries a learned offset per kept-prefix length (zero at initialisation), so that
+    the decoder knows how many slots it decodes from, not only through the mask vectors it attends to."""
+    nested_balance: float = 2.0
+    """``γ`` (the reference: 0): weight each sample's squared error by ``(mse / mse_k) ** γ`` (batch means, no
+    gradient). 0: the plain MSE, where the short prefixes' larger errors dominate the gradient; 1: every prefix
+    length ``k`` contributes the same relative improvement (the gradient of ``Σ_k share_k log mse_k``, at the
+    plain loss's scale); above 1 the longer prefixes, whose errors are smaller, weigh more still. γ = 2 trades a
+    2.5x higher k = 1 MSE for a ~2x lower full-length one at the CPU budget (docs/tokenizers.md)."""
 
     def __post_init__(self):
         object.__setattr__(self, "levels", tuple(self.levels))
@@ -149,12 +164,16 @@ class OATConfig:
                              f"got {self.nested_warmup}")
         if not 0.0 <= self.nested_encoder_grad <= 1.0:
             raise ValueError(f"nested_encoder_grad must lie in [0, 1], got {self.nested_encoder_grad}")
+        object.__setattr__(self, "nested_balance", float(self.nested_balance))
+        if self.nested_balance < 0:
+            raise ValueError(f"nested_balance must be >= 0, got {self.nested_balance}")
         if self.slot_masking not in SLOT_MASKINGS:
             raise ValueError(f"slot_masking must be one of {SLOT_MASKINGS}, got {self.slot_masking!r}")
 
 
 OAT_REFERENCE: dict[str, object] = {"nested_mode": "pow2", "nested_power": 0.0, "nested_loss": "one",
-                                    "nested_encoder_grad": 1.0, "slot_masking": "token", "nested_warmup": 0.0}
+                                    "nested_encoder_grad": 1.0, "slot_masking": "token", "nested_warmup": 0.0,
+                                    "prefix_queries": False, "nested_balance": 0.0}
 """The OAT reference's nested-dropout objective (one prefix per sample, k uniform over {1, 2, 4, 8}, from the
 first step), kept by name so the paper's setting stays reproducible: ``OATConfig(**OAT_REFERENCE)``."""
 
@@ -182,7 +201,7 @@ class OATTokenizer(ChunkTokenizer):
         num_tokens, levels, width, heads, dropout = cfg.num_tokens, cfg.levels, cfg.width, cfg.heads, cfg.dropout
         self.K, self.nested_dropout = num_tokens, cfg.nested_dropout
         self.nested_loss, self.nested_warmup, self.slot_masking = cfg.nested_loss, cfg.nested_warmup, cfg.slot_masking
-        self.nested_encoder_grad = cfg.nested_encoder_grad
+        self.nested_encoder_grad, self.nested_balance = cfg.nested_encoder_grad, cfg.nested_balance
         self.progress = 1.0  # share of the training run done; set by the fit loop (a custom loop may leave it)
         self.fsq = FSQ(levels)
         D, d, C = self.action_dim, width, self.fsq.dim
@@ -203,7 +222,8 @@ class OATTokenizer(ChunkTokenizer):
         lengths = prefix_lengths(num_tokens, cfg.nested_mode)
         self.register_buffer("prefix_choices", lengths, persistent=False)
         self.register_buffer("prefix_probs", prefix_probabilities(lengths, cfg.nested_power), persistent=False)
-        self.decoder = ChunkDecoder(horizon, D, d, cfg.decoder_depth, heads, ff_width(d), dropout)
+        self.decoder = ChunkDecoder(horizon, D, d, cfg.decoder_depth, heads, ff_width(d), dropout,
+                                    query_sets=num_tokens if cfg.prefix_queries else 0)
 
     @property
     def num_tokens(self) -> int:
@@ -230,12 +250,15 @@ class OATTokenizer(ChunkTokenizer):
         """Codes ``[B, K, C]`` → normalised chunk ``[B, H, D]``, keeping the first ``keep [B]`` slots."""
         slots = self.latent_embed(codes) + self.slot_embed  # [B, K, d]
         if keep is None:
-            return self.decoder(slots)
+            full = torch.full(codes.shape[:1], self.K - 1, device=codes.device)
+            return self.decoder(slots, query_set=full)
         masked = torch.arange(self.K, device=codes.device) >= keep[:, None]  # [B, K], a suffix
         if self.slot_masking == "attention":
             hidden = torch.zeros(masked.shape, device=codes.device).masked_fill(masked, float("-inf"))
-            return self.decoder(slots, context_mask=hidden[:, None, None, :])  # [B, 1, 1, K] over heads, queries
-        return self.decoder(torch.where(masked[..., None], self.mask_token.to(slots.dtype), slots))
+            # [B, 1, 1, K]: broadcast over heads and queries
+            return self.decoder(slots, context_mask=hidden[:, None, None, :], query_set=keep - 1)
+        slots = torch.where(masked[..., None], self.mask_token.to(slots.dtype), slots)
+        return self.decoder(slots, query_set=keep - 1)
 
     def sample_prefix(self, batch: int, shorter: bool = False) -> torch.Tensor:
         """Nested dropout: a kept prefix length per sample ``[B]`` (``shorter``: only lengths below ``K``)."""
@@ -271,8 +294,26 @@ class OATTokenizer(ChunkTokenizer):
                 scaled = codes.detach() + self.nested_encoder_grad * (codes - codes.detach())
                 codes = torch.where((keep < self.K)[:, None, None], scaled, codes)
             recon = self.reconstruct(codes, keep)  # [P * B, H, D]
-            loss = F.mse_loss(recon.float(), x.repeat(P, 1, 1))
+            err = (recon.float() - x.repeat(P, 1, 1)).square().mean(dim=(1, 2))  # [P * B]
+            loss = err.mean()
+            if self.nested_balance:
+                loss = (err * self.balance_weights(err.detach(), keep)).mean()
+            return loss, {"mse": err.mean().item()}
         return loss, {"mse": loss.item()}
+
+    def balance_weights(self, err: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+        """``nested_balance``: per-sample weights ``(mean(err) / mean(err | k)) ** γ`` ``[N]`` from errors ``err [N]``
+        of samples decoded at prefix lengths ``keep [N]`` (the batch's own means; no gradient flows through them).
+
+        Examples:
+            >>> norm = ActionNormalizer(-torch.ones(2), torch.ones(2))
+            >>> tok = OATTokenizer(norm, horizon=4, width=16, heads=2, nested_balance=1.0)
+            >>> tok.balance_weights(torch.tensor([4.0, 4.0, 1.0, 1.0]), torch.tensor([1, 1, 8, 8]))
+            tensor([0.6250, 0.6250, 2.5000, 2.5000])
+        """
+        total = torch.zeros(self.K + 1, device=err.device).index_add_(0, keep, err)
+        count = torch.zeros(self.K + 1, device=err.device).index_add_(0, keep, torch.ones_like(err))
+        return (err.mean() / (total / count.clamp(min=1)).clamp(min=1e-12)[keep]) ** self.nested_balance
 
     # -- ChunkTokenizer ------------------------------------------------------------------------------
     def _encode(self, x: torch.Tensor) -> torch.Tensor:
