@@ -87,8 +87,10 @@ def run_one(name: str, model: dict, train: dict, windows: DemoWindows, steps: in
 
 
 def step_costs(specs: list[tuple[str, dict, dict]], windows: DemoWindows, rounds: int = 3) -> dict[str, float]:
-    """Seconds per training step of each variant (fresh copies, 20 timed steps), timed in interleaved rounds
-    so that every variant sees the same machine load; the median round counts."""
+    """CPU seconds per training step of each variant (fresh copies, 20 timed steps), timed in interleaved
+    rounds; the median round counts. CPU time of this process, not wall time: runs side by side on a shared
+    machine inflate each other's wall time unevenly (a wall-clock probe gave one variant 2,732 and 3,307 steps
+    on two seeds)."""
     norm = ActionNormalizer.fit(windows.train_actions)
     x = norm.normalize(windows.train[keys.ACTION_CHUNK_KEY][:BATCH_SIZE])
     probes = {}
@@ -99,7 +101,8 @@ def step_costs(specs: list[tuple[str, dict, dict]], windows: DemoWindows, rounds
     times = {name: [] for name in probes}
     for _ in range(rounds):
         for name, probe in probes.items():
-            times[name].append(BATCH_SIZE / metrics.train_throughput(probe, x, bf16=True, batch=BATCH_SIZE, steps=20))
+            rate = metrics.train_throughput(probe, x, bf16=True, batch=BATCH_SIZE, steps=20, clock=time.process_time)
+            times[name].append(BATCH_SIZE / rate)
     return {name: statistics.median(t) for name, t in times.items()}
 
 

@@ -142,8 +142,11 @@ def codec_speed(tok: ChunkTokenizer, x: torch.Tensor, batch: int, seconds: float
     return out
 
 
-def train_throughput(tok: ChunkTokenizer, x: torch.Tensor, *, bf16: bool, batch: int = 128, steps: int = 5) -> float:
-    """Training chunks/s of a learned tokenizer (a copy: ``tok`` is untouched), fp32 or bf16 autocast."""
+def train_throughput(tok: ChunkTokenizer, x: torch.Tensor, *, bf16: bool, batch: int = 128, steps: int = 5,
+                     clock=time.perf_counter) -> float:
+    """Training chunks/s of a learned tokenizer (a copy: ``tok`` is untouched), fp32 or bf16 autocast.
+    ``clock``: wall time by default; ``time.process_time`` counts this process's CPU seconds only, which other
+    jobs on a shared machine do not inflate."""
     import copy
 
     model = copy.deepcopy(tok).train()
@@ -160,8 +163,8 @@ def train_throughput(tok: ChunkTokenizer, x: torch.Tensor, *, bf16: bool, batch:
 
     step()
     synchronize(device)
-    start = time.perf_counter()
+    start = clock()
     for _ in range(steps):
         step()
     synchronize(device)
-    return steps * xb.shape[0] / (time.perf_counter() - start)
+    return steps * xb.shape[0] / (clock() - start)

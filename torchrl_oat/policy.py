@@ -155,7 +155,7 @@ class TokenPolicy(TensorDictModuleBase):
         obs_normalizer: min/max statistics of the observations (default: identity on [-1, 1]).
         config: a :class:`TokenPolicyConfig` (default: the CPU defaults).
         **fields: its fields to override (``width``, ``depth``, ``heads``, ``dropout``, ``temperature``,
-            ``top_k``).
+            ``top_k``, ``block_size``).
 
     Shape:
         - in: ``observation_history [*B, To, O]``, ``task [*B, T]``.
