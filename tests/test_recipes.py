@@ -177,8 +177,11 @@ def test_benchmark_oat_budget_recipe(mw_demos_dir, tmp_path):
     out = tmp_path / "budget.json"
     run("recipes/benchmark_oat_budget.py", "--demos", str(mw_demos_dir), "--budget", "0.01", "--eval-every", "12",
         "--out", str(out))
+    from torchrl_oat.tokenizer_training import TRAIN_DEFAULTS
+
+    steps = int(TRAIN_DEFAULTS["oat"]["steps"] * 0.01)  # 1% of the default run, an evaluation every 12 steps
     curve = json.loads(out.read_text())["curve"]
-    assert [c["step"] for c in curve] == [12, 24]
+    assert [c["step"] for c in curve] == list(range(12, steps + 1, 12)) and len(curve) >= 2
     assert curve[0]["train_seconds"] < curve[1]["train_seconds"]
     assert set(curve[-1]["mse_by_prefix"]) == {"1", "2", "4", "8"} and out.with_suffix(".png").exists()
 
