@@ -125,7 +125,6 @@ def main(args: Args) -> dict:
                                        + styled)
     out.mkdir(parents=True, exist_ok=True)
     logger = get_logger(args.logger, logger_name=str(out / "logs"), experiment_name="bc_oat")
-    torch.manual_seed(args.seed)
 
     # 1. demos (shared between runs)
     demos = load_demos(demos_dir) if (demos_dir / "meta.json").exists() else generate_demos(
@@ -135,6 +134,7 @@ def main(args: Args) -> dict:
         raise SystemExit(f"{demos_dir} holds demos with {meta.get('styles', 1)} styles, not --demo-styles "
                          f"{args.demo_styles}: pass another --demos-dir")
     print(f"demos: {meta['num_episodes']} episodes, {meta['num_transitions']} transitions in {demos_dir}")
+    torch.manual_seed(args.seed)  # after the demos: a run that generates them trains as one that loads them
     windows = DemoWindows(demos, seed=args.seed)
     small = {"width": 32, "depth": 1} if args.quick else {}
     # training seconds per stage, kept across resumed runs (a skipped stage keeps the time it took)

@@ -104,6 +104,16 @@ def test_bc_oat_quick(bc_quick_run):
     assert json.loads((out / "results.json").read_text())["success_by_prefix"] == results["success_by_prefix"]
 
 
+def test_bc_oat_trains_the_same_whether_it_generates_or_loads_its_demos(bc_quick_run, tmp_path):
+    """The fixture's run generated its demos; a run on the saved demos trains the same tokenizer and policy."""
+    first, _ = bc_quick_run
+    out = tmp_path / "again"
+    run("recipes/bc_oat.py", "--quick", "--out", str(out), "--demos-dir", str(first.parent / "demos"))
+    a, b = (json.loads((d / "results.json").read_text()) for d in (first, out))
+    assert a["tokenizer"]["val_mse_by_prefix"] == b["tokenizer"]["val_mse_by_prefix"]
+    assert a["success_by_prefix"] == b["success_by_prefix"]
+
+
 def test_agent_file_alone_rebuilds_the_recipes_env_and_evaluation(bc_quick_run):
     """The agent file carries what the env needs: evaluating it with only the file's contents reproduces the
     recipe's k = 2 evaluation (same fixed episodes)."""
