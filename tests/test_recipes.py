@@ -105,13 +105,23 @@ def test_bc_oat_quick(bc_quick_run):
 
 
 def test_bc_oat_trains_the_same_whether_it_generates_or_loads_its_demos(bc_quick_run, tmp_path):
-    """The fixture's run generated its demos; a run on the saved demos trains the same tokenizer and policy."""
+    """The fixture's run generated its demos; a run on the saved demos trains the same tokenizer and policy.
+
+    Equal up to float summation order (MKL may pick kernels by memory alignment, which moves the last digits
+    on some CPUs); another seed moves this quick tokenizer's MSE by several percent and the policy's weights
+    by tenths.
+    """
+    import torch
+
     first, _ = bc_quick_run
     out = tmp_path / "again"
     run("recipes/bc_oat.py", "--quick", "--out", str(out), "--demos-dir", str(first.parent / "demos"))
     a, b = (json.loads((d / "results.json").read_text()) for d in (first, out))
-    assert a["tokenizer"]["val_mse_by_prefix"] == b["tokenizer"]["val_mse_by_prefix"]
-    assert a["success_by_prefix"] == b["success_by_prefix"]
+    assert a["tokenizer"]["val_mse_by_prefix"] == pytest.approx(b["tokenizer"]["val_mse_by_prefix"], rel=1e-4)
+    pa, pb = (torch.load(d / "policy.pt", weights_only=False)["state_dict"] for d in (first, out))
+    assert pa.keys() == pb.keys()
+    for name in pa:
+        torch.testing.assert_close(pa[name], pb[name], rtol=1e-3, atol=1e-3, msg=name)
 
 
 def test_agent_file_alone_rebuilds_the_recipes_env_and_evaluation(bc_quick_run):
