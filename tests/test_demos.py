@@ -110,3 +110,13 @@ def test_foreign_directories_are_refused(tmp_path):
     (tmp_path / "meta.json").write_text(json.dumps({"format_version": 99}))
     with pytest.raises(ValueError, match="demo format 99"):
         load_demos(tmp_path)
+
+
+@pytest.mark.parametrize(("suite", "tasks", "message"), [
+    ("dm_control", "point_mass-easy", "no scripted expert for dm_control task point_mass-easy; dm_control has no"),
+    ("robosuite", "lift,stack", "no scripted expert for robosuite task stack; experts exist for lift, can, square"),
+])
+def test_tasks_without_an_expert_are_refused_by_name_before_anything_is_written(tmp_path, suite, tasks, message):
+    with pytest.raises(ValueError, match=message):
+        generate_demos(suite, tasks, episodes=1, out=tmp_path / "d", progress=False)
+    assert not list(tmp_path.iterdir())

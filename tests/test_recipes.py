@@ -107,9 +107,10 @@ def test_bc_oat_quick(bc_quick_run):
 def test_bc_oat_trains_the_same_whether_it_generates_or_loads_its_demos(bc_quick_run, tmp_path):
     """The fixture's run generated its demos; a run on the saved demos trains the same tokenizer and policy.
 
-    Equal up to float summation order (MKL may pick kernels by memory alignment, which moves the last digits
-    on some CPUs); another seed moves this quick tokenizer's MSE by several percent and the policy's weights
-    by tenths.
+    Equal up to float rounding: the process that ran the simulator computes the last digits differently (the
+    quick MSE moves by ~1e-6 relative; 20 Adam steps carry that to a relative weight distance of ~1e-3),
+    while another seed moves this MSE by several percent and the policy's weights by their own size (measured
+    relative distance 1.05).
     """
     import torch
 
@@ -120,8 +121,8 @@ def test_bc_oat_trains_the_same_whether_it_generates_or_loads_its_demos(bc_quick
     assert a["tokenizer"]["val_mse_by_prefix"] == pytest.approx(b["tokenizer"]["val_mse_by_prefix"], rel=1e-4)
     pa, pb = (torch.load(d / "policy.pt", weights_only=False)["state_dict"] for d in (first, out))
     assert pa.keys() == pb.keys()
-    for name in pa:
-        torch.testing.assert_close(pa[name], pb[name], rtol=1e-3, atol=1e-3, msg=name)
+    distance = sum((pa[k].float() - pb[k].float()).square().sum() for k in pa).sqrt()
+    assert distance / sum(pa[k].float().square().sum() for k in pa).sqrt() < 0.02
 
 
 def test_agent_file_alone_rebuilds_the_recipes_env_and_evaluation(bc_quick_run):
@@ -298,3 +299,18 @@ def test_benchmark_bc_block_methods_run_after_their_plain_run(tmp_path):
     proc = subprocess.run([sys.executable, "recipes/benchmark_bc.py", "--tokenizers", "oat@x", "--out",
                            str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "KIND@bN" in proc.stderr
+
+
+def test_benchmark_depth_quick(bc_quick_run, tmp_path):
+    """Fixed prefixes and both depth rules on the same episodes; the table, the frontier and a resumed rerun."""
+    run_dir, _ = bc_quick_run
+    out = tmp_path / "depth"
+    printed = run("recipes/benchmark_depth.py", "--quick", "--runs", str(run_dir), "--out", str(out))
+    table = json.loads((out / "results.json").read_text())
+    assert set(table["configs"]) == {"k1", "k2", "k4", "k8", "confidence0.9", "uncertain0.5", "refinement0.2"}
+    assert table["configs"]["k8"]["latency_share"] == 1.0 and table["configs"]["k2"]["mean_tokens"] == 2
+    for row in table["configs"].values():
+        assert 0 <= row["success"]["mean"] <= 1 and row["latency_ms"] > 0 and 1 <= row["mean_tokens"] <= 8
+    assert (out / "frontier.png").exists() and (out / "depth_by_task.png").exists() and "| k8 |" in printed
+    again = run("recipes/benchmark_depth.py", "--quick", "--runs", str(run_dir), "--out", str(out))
+    assert "confidence0.9: success" not in again, "every evaluation was cached"

@@ -6,6 +6,7 @@ raw chunks). Both carry the suite and task set they were trained for, the action
 the observation history, and behind one protocol:
 
 - ``actor(prefix=k)``: a TensorDict module that decides with ``k`` ids (changes nothing in the agent);
+  ``actor(depth=rule)`` decides how many per decision (:mod:`torchrl_oat.depth`);
 - ``env_transform(...)``: the transform to append to an env (ids → chunk → executed actions);
 - ``make_env(task, ...)``: a ready env for one task (observation history, the transform);
 - ``chunk(decision)``: the chunk a decision stands for (ids decoded, or the raw chunk);
@@ -139,10 +140,18 @@ class TokenAgent(Agent):
     def check_prefix(self, prefix: int | None) -> None:
         self.tokenizer.check_prefix(prefix)
 
-    def actor(self, prefix: int | None = None) -> TensorDictModuleBase:
-        """The policy deciding with ``prefix`` ids (default all ``K``)."""
+    def actor(self, prefix: int | None = None, depth=None) -> TensorDictModuleBase:
+        """The policy deciding with ``prefix`` ids (default all ``K``), or under the adaptive-depth rule
+        ``depth`` (a :class:`~torchrl_oat.depth.DepthRule`: ragged ids ``[*B, K]``, the length used at
+        ``("vla_action", "depth")``)."""
         self.check_prefix(prefix)
-        return self.policy.with_prefix(prefix)
+        if depth is None:
+            return self.policy.with_prefix(prefix)
+        from torchrl_oat.depth import AdaptiveActor
+
+        if prefix is not None:
+            raise ValueError(f"give a prefix or a depth rule, not both (prefix={prefix}, depth={depth})")
+        return AdaptiveActor(self.policy, depth, tokenizer=self.tokenizer, num_exec=self.num_exec)
 
     def chunk(self, decision: TensorDictBase) -> torch.Tensor:
         """The chunk ``[*B, H, D]`` (raw units) of a decision the actor wrote: its ids decoded."""
@@ -176,8 +185,10 @@ class ChunkAgent(Agent):
         if prefix is not None:
             raise ValueError(f"a ChunkAgent writes whole chunks: prefix must be None, got {prefix}")
 
-    def actor(self, prefix: int | None = None) -> TensorDictModuleBase:
+    def actor(self, prefix: int | None = None, depth=None) -> TensorDictModuleBase:
         self.check_prefix(prefix)
+        if depth is not None:
+            raise ValueError("a ChunkAgent writes whole chunks: it has no adaptive depth")
         return self.policy
 
     def chunk(self, decision: TensorDictBase) -> torch.Tensor:

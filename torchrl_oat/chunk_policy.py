@@ -26,7 +26,7 @@ from torch import nn
 from torchrl_oat import keys
 from torchrl_oat.checkpoint import load_module, save_module
 from torchrl_oat.normalize import ActionNormalizer
-from torchrl_oat.policy import ObsEncoder
+from torchrl_oat.obs_encoder import ObsEncoder
 
 NORMALIZED_CHUNK_KEY = ("vla_action", "chunk_normalized")
 """The chunk in the normalised action space ``[*B, H, D]`` (what the regression loss compares)."""

@@ -25,7 +25,8 @@ from torch import nn
 from torchrl.modules import ValueOperator
 
 from torchrl_oat import keys
-from torchrl_oat.policy import ObsEncoder, TokenPolicy
+from torchrl_oat.obs_encoder import ObsEncoder
+from torchrl_oat.policy import TokenPolicy
 
 
 class ValueNet(nn.Module):

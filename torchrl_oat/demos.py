@@ -37,7 +37,7 @@ from tqdm.auto import tqdm
 
 from torchrl_oat import keys
 from torchrl_oat.envs import DEFAULT_MAX_STEPS, episode_seed, make_env, resolve_tasks
-from torchrl_oat.experts import make_expert
+from torchrl_oat.experts import check_experts, make_expert
 from torchrl_oat.experts.styles import StyledExpert, chunk_spread
 
 FORMAT_VERSION = 1
@@ -167,6 +167,7 @@ def generate_demos(
     """
     out = Path(out)
     task_list = resolve_tasks(suite, tasks)
+    check_experts(suite, task_list)
     max_steps = DEFAULT_MAX_STEPS[suite] if max_steps is None else max_steps
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")

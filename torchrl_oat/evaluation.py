@@ -74,6 +74,7 @@ def evaluate_agent(
     tasks: str | Sequence[str] | None = None,
     *,
     prefix: int | None = None,
+    depth=None,
     episodes_per_task: int = 50,
     num_envs: int = 8,
     num_exec: int | None = None,
@@ -91,6 +92,8 @@ def evaluate_agent(
         tasks: some of the agent's tasks (default: all); each keeps its episodes (seeds follow its index in
             the agent's task set).
         prefix: ``k``, the ids a decision uses (default: all ``K``; ``None`` for a ``ChunkAgent``).
+        depth: instead of a fixed ``k``, an adaptive-depth rule (:class:`~torchrl_oat.depth.DepthRule`) that
+            picks the ids of each decision.
         episodes_per_task: episodes per task (the same seeds for every call with the same ``seed``).
         num_envs: envs stepped together (rounded up to a multiple of the number of tasks).
         num_exec: ``n``, executed actions per decision (default: the agent's).
@@ -102,13 +105,15 @@ def evaluate_agent(
 
     Returns:
         ``{"success": float, "success_by_task": {task: float}, "episodes": int, "env_steps": int,
-        "decisions": int, "decode_failures": int, "seconds": float}``.
+        "decisions": int, "decode_failures": int, "seconds": float, "mean_tokens": float,
+        "tokens_by_task": {task: {k: decisions}}, "tokens_by_decision": {task: [mean k of the i-th decision]}}``
+        (token counts for a ``TokenAgent``: ``k``, or what the rule chose).
     """
     task_set = agent.tasks
     task_list = task_set if tasks is None else resolve_tasks(agent.suite, tasks)
     if not set(task_list) <= set(task_set):
         raise ValueError(f"tasks {task_list} are not all in the agent's task set {task_set}")
-    policy = agent.actor(prefix)  # checks k; decides with k ids without changing the agent
+    policy = agent.actor(prefix, depth)  # checks k; decides with k ids without changing the agent
     agent = on_cpu(agent)
     num_exec = num_exec or agent.num_exec
     per_wave = max(1, -(-num_envs // len(task_list)))  # envs per task in a wave
@@ -121,6 +126,7 @@ def evaluate_agent(
         policy = OnDevice(policy)  # observations go to the policy's device, its outputs come back
     counts_failures = getattr(agent.tokenizer, "variable_length", False)
     wins = {task: [] for task in task_list}
+    used = {task: [] for task in task_list}  # per episode: the ids of each decision [T]
     env_steps = decisions = failures = 0
     start = time.perf_counter()
     bar = tqdm(total=episodes_per_task * len(task_list), desc=f"eval k={prefix or '-'}", disable=not progress,
@@ -139,8 +145,11 @@ def evaluate_agent(
             counted = (torch.arange(len(seeds)) % per_wave < count)[:, None]  # [n, 1]: not a repeated episode
             valid = valid & counted
             success = (roll["next", keys.SUCCESS].reshape(len(seeds), -1) & valid).any(1)
+            tokens = tokens_used(roll, agent, prefix).reshape(len(seeds), -1)  # [n, T]
             for i, task in enumerate(task_list):
                 wins[task] += success[i * per_wave : i * per_wave + count].tolist()
+                used[task] += [row[v] for row, v in zip(tokens[i * per_wave : i * per_wave + count],
+                                                        valid[i * per_wave : i * per_wave + count], strict=True)]
             decisions += int(valid.sum())
             env_steps += int((roll["next", "step_count"].reshape(len(seeds), -1) * valid).max(1).values.sum())
             if counts_failures:
@@ -154,14 +163,45 @@ def evaluate_agent(
     by_task = {task: sum(w) / len(w) for task, w in wins.items()}
     return {"success": sum(by_task.values()) / len(by_task), "success_by_task": by_task,
             "episodes": sum(len(w) for w in wins.values()), "env_steps": env_steps, "decisions": decisions,
-            "decode_failures": failures, "seconds": time.perf_counter() - start}
+            "decode_failures": failures, "seconds": time.perf_counter() - start, **token_counts(used)}
 
 
-def decision_latency(agent, observation: TensorDict, *, prefix: int | None = None, repeats: int = 50,
+def tokens_used(roll: TensorDict, agent, prefix: int | None) -> torch.Tensor:
+    """The ids each decision of a rollout used ``[*B, T]``: what an adaptive actor recorded, else ``k``
+    (0 for a ``ChunkAgent``)."""
+    from torchrl_oat.depth import DEPTH_KEY
+
+    shape = roll.batch_size
+    if DEPTH_KEY in roll.keys(True):
+        return roll[DEPTH_KEY].reshape(shape)
+    return torch.full(shape, (prefix or getattr(agent, "num_tokens", 0)) if agent.tokenizer is not None else 0)
+
+
+def token_counts(used: dict[str, list[torch.Tensor]]) -> dict:
+    """Per-episode ids per decision → mean ids per decision, counts of each ``k`` per task, and the mean ``k`` of
+    the i-th decision per task (where the episode's phase asks for more or fewer)."""
+    every = torch.cat([t for episodes in used.values() for t in episodes]).float()
+    by_task, by_decision = {}, {}
+    for task, episodes in used.items():
+        flat = torch.cat(episodes) if episodes else torch.zeros(0, dtype=torch.long)
+        values, counts = flat.unique(return_counts=True)
+        by_task[task] = {str(int(v)): int(c) for v, c in zip(values, counts, strict=True)}
+        longest = max((len(t) for t in episodes), default=0)
+        sums, n = torch.zeros(longest), torch.zeros(longest)
+        for t in episodes:
+            sums[: len(t)] += t.float()
+            n[: len(t)] += 1
+        by_decision[task] = (sums / n.clamp(min=1)).tolist()
+    return {"mean_tokens": float(every.mean()) if every.numel() else 0.0, "tokens_by_task": by_task,
+            "tokens_by_decision": by_decision}
+
+
+def decision_latency(agent, observation: TensorDict, *, prefix: int | None = None, depth=None, repeats: int = 50,
                      warmup: int = 5) -> float:
     """Median wall time (ms) of one decision at the batch of ``observation``: the agent's actor writes its
     decision (``k`` ids, or a raw chunk) and :meth:`~torchrl_oat.agent.Agent.chunk` turns it into the chunk,
-    on the policy's device (ids move to the tokenizer's).
+    on the policy's device (ids move to the tokenizer's). ``depth``: an adaptive-depth rule instead of ``k``
+    (its latency depends on the observation: time each one of a set, :func:`mean_decision_latency`).
 
     Examples:
         >>> import torch
@@ -177,7 +217,7 @@ def decision_latency(agent, observation: TensorDict, *, prefix: int | None = Non
         True
     """
     times = []
-    actor = agent.actor(prefix)
+    actor = agent.actor(prefix, depth)
     device = module_device(agent.policy)
     observation = observation.to(device)
     with set_exploration_type(ExplorationType.RANDOM), torch.inference_mode():
@@ -201,3 +241,24 @@ def latency_by_prefix(configs: dict, observation: TensorDict, *, rounds: int = 5
         for name, (agent, k) in configs.items():
             samples[name].append(decision_latency(agent, observation, prefix=k, repeats=repeats, warmup=2))
     return {name: float(torch.tensor(v).median()) for name, v in samples.items()}
+
+
+def mean_decision_latency(configs: dict, observations: TensorDict, *, rounds: int = 3,
+                          repeats: int = 5) -> dict[str, float]:
+    """Mean over the rows of ``observations [N]`` of each row's median batch-1 decision latency (ms), for several
+    ``name: (agent, k_or_rule)`` configurations (a fixed prefix ``k``, or a :class:`~torchrl_oat.depth.DepthRule`),
+    measured round-robin (``rounds`` passes over the rows) so that load drifts affect them alike."""
+    from torchrl_oat.depth import DepthRule
+
+    samples = {name: [[] for _ in range(observations.shape[0])] for name in configs}
+    for _ in range(rounds):
+        for row in range(observations.shape[0]):
+            obs = observations[row : row + 1]
+            for name, (agent, how) in configs.items():
+                rule = how if isinstance(how, DepthRule) else None
+                prefix = None if rule is not None else how
+                samples[name][row].append(decision_latency(agent, obs, prefix=prefix, depth=rule, repeats=repeats,
+                                                           warmup=1))
+    return {name: float(torch.tensor([torch.tensor(r).median() for r in rows]).mean())
+            for name, rows in samples.items()}
+

@@ -37,6 +37,7 @@ Examples:
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import torch
@@ -51,6 +52,8 @@ from torchrl_oat.checkpoint import load_module, save_module
 from torchrl_oat.config import make_config
 from torchrl_oat.keys import PAD
 from torchrl_oat.normalize import ActionNormalizer
+from torchrl_oat.obs_encoder import ObsEncoder
+from torchrl_oat.token_dist import TokenDist
 from torchrl_oat.transformer import Block, additive, block_causal_mask, ff_width
 from torchrl_oat.wrapper import Wrapper
 
@@ -58,58 +61,10 @@ TOKEN_LOG_PROB_KEY = ("vla_action", "token_log_prob")
 """Per-token log-probabilities ``[*B, k]`` of the ids the policy wrote (0 after a sequence's end)."""
 LOG_PROB_KEY = "action_log_prob"
 """Their sum ``[*B]``: the log-probability of the whole id sequence (TorchRL's default log-prob key)."""
+StopRule = Callable[[int, torch.Tensor, torch.Tensor], "torch.Tensor | None"]
+"""``stop(i, ids [B, i], next_logp [B, n, V']) -> ended rows [B] | None`` (see :meth:`TokenPolicy.sample`)."""
 FILE_FORMAT = "torchrl_oat.policy/2"
 """Version 2: the decoder is the package's :class:`~torchrl_oat.transformer.Block` (version 1 files do not load)."""
-
-
-class ObsEncoder(nn.Module):
-    """Observation history + task → ``To`` memory vectors for the decoder's cross-attention.
-
-    Each history step is normalised (min/max statistics of the demos, saved with the policy), concatenated
-    with the task one-hot and passed through a two-layer MLP; a learned embedding marks its time step.
-
-    Shape:
-        - obs: ``[B, To, O]``, task: ``[B, T]`` → memory ``[B, To, d]``.
-    """
-
-    def __init__(self, obs_normalizer: ActionNormalizer, num_tasks: int, obs_horizon: int, dim: int):
-        super().__init__()
-        self.normalizer = obs_normalizer
-        self.mlp = nn.Sequential(nn.Linear(obs_normalizer.action_dim + num_tasks, dim), nn.GELU(),
-                                 nn.Linear(dim, dim))
-        self.time = nn.Parameter(torch.randn(obs_horizon, dim) * 0.02)  # [To, d]
-
-    def forward(self, obs: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
-        B, To, _ = obs.shape
-        x = torch.cat([self.normalizer.normalize(obs), task[:, None].expand(B, To, -1)], dim=-1)  # [B, To, O + T]
-        return self.mlp(x) + self.time
-
-
-def after_end(pad: torch.Tensor) -> torch.Tensor:
-    """``[*B, k]`` PAD mask → the positions whose predecessor is PAD too (past the end-of-sequence slot)."""
-    return torch.cat([torch.zeros_like(pad[..., :1]), pad[..., :-1]], dim=-1)
-
-
-class TokenDist(torch.distributions.Categorical):
-    """Per-position categorical over the policy's output ids ``[*B, k]`` that understands ``PAD`` suffixes.
-
-    ``log_prob(ids)`` scores the first ``PAD`` of a sequence as its ``EOS`` and every later position as 0
-    (log 1): the sequence has ended. Fixed-length tokenizers never write ``PAD``.
-    """
-
-    def __init__(self, logits: torch.Tensor, eos: int | None, raw_logits: torch.Tensor | None = None):
-        super().__init__(logits=logits)
-        self.eos = eos
-        self.raw_logits = logits if raw_logits is None else raw_logits
-        """The temperature-scaled logits before the top-k truncation ``[*B, k, V_out]`` (finite everywhere:
-        what a KL penalty to a reference policy compares)."""
-
-    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
-        pad = value == PAD
-        if self.eos is None or not pad.any():
-            return super().log_prob(value)
-        lp = super().log_prob(torch.where(pad, self.eos, value))
-        return lp.masked_fill(after_end(pad), 0.0)
 
 
 @dataclass(frozen=True)
@@ -265,11 +220,15 @@ class TokenPolicy(TensorDictModuleBase):
         return TokenDist(self._mask_top_k(raw), self.eos, raw_logits=raw)
 
     # -- sampling ------------------------------------------------------------------------------------
-    def _pick(self, logits: torch.Tensor, greedy: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        """Logits ``[B, n, V_out]`` → (ids ``[B, n]``, their log-probabilities ``[B, n]``) under the top-k
-        truncation."""
+    def _support(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Temperature-scaled logits ``[B, n, V_out]`` → what sampling draws from: log-probabilities over the
+        top-k support ``[B, n, V']`` and the support's ids (``None``: the whole vocabulary)."""
         values, index = self._truncate(logits.float())
-        logp = values.log_softmax(-1)
+        return values.log_softmax(-1), index
+
+    @staticmethod
+    def _pick(logp: torch.Tensor, index: torch.Tensor | None, greedy: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """Log-probabilities over the support ``[B, n, V']`` → (ids ``[B, n]``, their log-probabilities ``[B, n]``)."""
         if greedy:
             choice = logp.argmax(-1, keepdim=True)  # [B, n, 1]
         else:
@@ -279,7 +238,7 @@ class TokenPolicy(TensorDictModuleBase):
 
     @torch.no_grad()
     def sample(self, td: TensorDictBase, num_tokens: int | None = None, *, greedy: bool | None = None,
-               use_cache: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+               use_cache: bool = True, stop: StopRule | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Sample ``k`` ids per observation: (ids ``[B, k]``, per-token log-probs ``[B, k]``), batch flattened.
 
         Args:
@@ -287,6 +246,11 @@ class TokenPolicy(TensorDictModuleBase):
             num_tokens: ``k`` (default ``K``).
             greedy: argmax instead of sampling (default: from TorchRL's exploration type).
             use_cache: the KV-cached loop (``False`` recomputes the whole prefix at each step; same ids).
+            stop: adaptive depth: called at every block boundary ``0 < i < k`` as ``stop(i, ids[:, :i], logp)``
+                with the next block's log-probabilities ``[B, n, V']`` over what sampling draws from (temperature,
+                top-k support), it returns the rows that end at ``i`` ids ``[B]`` (or ``None``: none); an ended
+                row's later ids are ``PAD`` with log-prob 0, and the loop ends when every row has (before drawing
+                any more ids).
         """
         k = self.num_tokens if num_tokens is None else num_tokens
         if not 1 <= k <= self.num_tokens:
@@ -298,7 +262,8 @@ class TokenPolicy(TensorDictModuleBase):
         device = mk.device
         ids = torch.full((B, k), PAD, dtype=torch.long, device=device)
         logps = torch.zeros(B, k, device=device)
-        ended = torch.zeros(B, dtype=torch.bool, device=device)
+        ended = torch.zeros(B, dtype=torch.bool, device=device)  # rows past their EOS, or stopped
+        ragged = self.eos is not None or stop is not None
         x = self.embed.weight[self.bos].expand(B, min(b, k), d) + self.pos[: min(b, k)]  # [B, n, d]: the 1st block
         cache = x.new_empty(len(self.blocks), 2, B, h, k, d // h) if use_cache else None
         weights = [block.step_weights() for block in self.blocks] if use_cache else None
@@ -312,15 +277,23 @@ class TokenPolicy(TensorDictModuleBase):
                 x = self.embed(self._inputs(ids[:, : i + n].clamp_min(0))) + self.pos[: i + n]  # [B, i + n, d]
                 for j, block in enumerate(self.blocks):
                     x = block(x, mask=self.causal[: i + n, : i + n], context_kv=(mk[j], mv[j]))
-            tok, logp = self._pick(self._logits(x[:, -n:], head), greedy)  # [B, n]
-            if self.eos is None:  # fixed length: no sequence ends early
+            support, index = self._support(self._logits(x[:, -n:], head))  # [B, n, V']
+            if stop is not None and i > 0:
+                rows = stop(i, ids[:, :i], support)
+                if rows is not None:
+                    ended = ended | rows
+                    if ended.all():
+                        break
+            tok, logp = self._pick(support, index, greedy)  # [B, n]
+            if not ragged:  # fixed length: no sequence ends early
                 ids[:, i : i + n], logps[:, i : i + n] = tok, logp
-            else:  # b = 1
+            else:
                 ids[:, i : i + n] = torch.where(ended[:, None], PAD, tok)
                 logps[:, i : i + n] = torch.where(ended[:, None], 0.0, logp)
-                ended = ended | (tok[:, 0] == self.eos)
-                if ended.all():
-                    break
+                if self.eos is not None:  # b = 1
+                    ended = ended | (tok[:, 0] == self.eos)
+                    if ended.all():
+                        break
             if use_cache and i + n < k:  # the next block's inputs: this block's ids
                 m = min(b, k - i - n)
                 x = self.embed(tok[:, :m]) + self.pos[i + n : i + n + m]  # [B, m, d]

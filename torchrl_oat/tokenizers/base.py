@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from torchrl_oat.checkpoint import cpu_state, read_payload, write_atomic
+from torchrl_oat.keys import PAD
 from torchrl_oat.normalize import ActionNormalizer
 
 FILE_FORMAT = "torchrl_oat.tokenizer/1"
@@ -106,12 +107,22 @@ class ChunkTokenizer(nn.Module):
         raise ValueError(f"{self.kind} decodes {list(self.prefix_lengths)} ids (whole levels), got {prefix}")
 
     def check_ids(self, ids: torch.Tensor) -> None:
-        """Raise ``ValueError`` unless ``ids`` is an integer tensor ``[*B, k]`` with a valid ``k`` and values."""
+        """Raise ``ValueError`` unless ``ids`` is an integer tensor ``[*B, k]`` with a valid ``k`` and values.
+
+        A prefix-decodable tokenizer also reads ragged rows: a ``PAD`` suffix marks where each row's prefix ends
+        (at least one id per row), as an adaptive-depth policy writes them.
+        """
         if not isinstance(ids, torch.Tensor) or ids.is_floating_point() or ids.is_complex() or ids.dtype == torch.bool:
             raise ValueError(f"ids must be an integer tensor, got {getattr(ids, 'dtype', type(ids))}")
         if ids.ndim < 1:
             raise ValueError("ids must have a token dimension [*B, k]")
         self.check_prefix(ids.shape[-1])
+        pad = ids == PAD
+        if self.prefix_decodable and pad.any():
+            check_pad_suffix(pad)
+            if pad[..., 0].any():
+                raise ValueError("a ragged row must hold at least one id before its PAD suffix")
+            ids = ids[~pad]
         if ids.numel() and (ids.min() < 0 or ids.max() >= self.vocab_size):
             raise ValueError(f"ids must lie in [0, {self.vocab_size}), got range [{ids.min()}, {ids.max()}]")
 
@@ -187,6 +198,12 @@ class ChunkTokenizer(nn.Module):
 
     def extra_repr(self) -> str:
         return f"H={self.horizon}, D={self.action_dim}, K={self.num_tokens}, V={self.vocab_size}"
+
+
+def check_pad_suffix(pad: torch.Tensor) -> None:
+    """Raise ``ValueError`` unless ``PAD`` (mask ``pad [*B, k]``) only ever forms a suffix of each row."""
+    if (pad[..., :-1] & ~pad[..., 1:]).any():
+        raise ValueError(f"PAD ({PAD}) may only form a suffix of a sequence")
 
 
 def load_tokenizer(path: str | os.PathLike) -> ChunkTokenizer:

@@ -36,7 +36,7 @@ from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 from torchrl_oat.config import make_config
 from torchrl_oat.keys import PAD
 from torchrl_oat.normalize import ActionNormalizer
-from torchrl_oat.tokenizers.base import ChunkTokenizer
+from torchrl_oat.tokenizers.base import ChunkTokenizer, check_pad_suffix
 
 
 @dataclass(frozen=True)
@@ -152,8 +152,7 @@ class FASTTokenizer(ChunkTokenizer):
         valid = ids[~pad]
         if valid.numel() and (valid.min() < 0 or valid.max() >= self.vocab_size):
             raise ValueError(f"ids must lie in [0, {self.vocab_size}) (or be PAD={PAD} at the end)")
-        if (pad[..., :-1] & ~pad[..., 1:]).any():
-            raise ValueError(f"PAD ({PAD}) may only form a suffix of a sequence")
+        check_pad_suffix(pad)
 
     # -- ChunkTokenizer ------------------------------------------------------------------------------
     def decode(self, ids: torch.Tensor) -> torch.Tensor:

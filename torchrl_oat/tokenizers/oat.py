@@ -52,6 +52,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from torchrl_oat.config import make_config
+from torchrl_oat.keys import PAD
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import ChunkTokenizer
 from torchrl_oat.tokenizers.fsq import FSQ
@@ -322,9 +323,10 @@ class OATTokenizer(ChunkTokenizer):
     def _decode(self, ids: torch.Tensor) -> torch.Tensor:
         B, k = ids.shape
         full = torch.zeros(B, self.K, dtype=torch.long, device=ids.device)
-        full[:, :k] = ids  # the suffix is replaced by the mask token below
+        full[:, :k] = ids.clamp_min(0)  # the suffix (and a ragged row's PAD) is replaced by the mask token below
         codes = self.fsq.ids_to_codes(full)  # [B, K, C]
-        return self.reconstruct(codes, torch.full((B,), k, device=ids.device)).float()
+        keep = (ids != PAD).sum(1)  # [B]: each row's prefix (k when no row is ragged)
+        return self.reconstruct(codes, keep).float()
 
 
 class OATxTokenizer(OATTokenizer):

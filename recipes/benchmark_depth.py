@@ -1,0 +1,231 @@
+"""Adaptive autoregressive depth: success against mean decision latency for fixed prefixes and depth rules.
+
+    python recipes/benchmark_depth.py --runs runs/bench/bc20/oat-seed0 runs/bench/bc20/oat-seed1 \\
+        --out runs/bench/depth --docs docs/results/adaptive_depth
+    python recipes/benchmark_depth.py --quick --runs runs/metaworld-mt4-oat-seed0 --out /tmp/depth   # smoke run
+
+For each trained OAT run (a ``bc_oat.py`` directory or agent file) every configuration — fixed ``k`` ∈
+``--prefixes``, :class:`~torchrl_oat.depth.ConfidenceRule` at each ``--confidence`` threshold and
+:class:`~torchrl_oat.depth.RefinementRule` at each ``--refinement`` threshold — is evaluated on the same fixed
+episodes (the run's seed; ``--episodes`` per task) and its batch-1 decision latency is timed on the same
+observations (``--latency-obs`` states visited by the run's own ``k = K`` policy, round-robin over the
+configurations, one torch thread). Each (run, configuration) evaluation is written to
+``<out>/<run>/<config>.json`` and skipped when there, so an interrupted benchmark resumes.
+
+The aggregate — per configuration the mean success over runs with a 95% two-level bootstrap interval (runs,
+then episodes), mean ids per decision, mean latency and its share of ``k = K``'s, ids chosen per task — goes
+to ``<out>/results.{json,md}``, the frontier plot ``<out>/frontier.png`` (success against mean latency) and
+the histogram ``<out>/depth_by_task.png`` (and to ``--docs`` when given), with the machine.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import shlex
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import tyro
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_oat import keys, report
+from torchrl_oat.agent import TokenAgent, load_agent
+from torchrl_oat.depth import ConfidenceRule, DepthRule, RefinementRule
+from torchrl_oat.evaluation import evaluate_agent, mean_decision_latency
+from torchrl_oat.stats import counts_from_eval, success_interval
+
+
+@dataclass
+class Args:
+    runs: list[str]
+    """Trained OAT runs (bc_oat directories or agent files), e.g. one per seed."""
+    prefixes: tuple[int, ...] = (1, 2, 4, 8)
+    """Fixed prefix lengths to compare against."""
+    confidence: tuple[float, ...] = (0.7, 0.9)
+    """ConfidenceRule thresholds (largest next-id probability): stop where the next id is at least this sure."""
+    uncertain: tuple[float, ...] = (0.3, 0.5)
+    """ConfidenceRule(stop_when="uncertain") thresholds: stop where the next id is less sure than this."""
+    refinement: tuple[float, ...] = (0.1, 0.2)
+    """RefinementRule thresholds (RMS move of the executed actions, normalised units)."""
+    episodes: int = 50
+    """Evaluation episodes per task."""
+    latency_obs: int = 32
+    """Observations the latency is averaged over."""
+    out: str = "runs/benchmark_depth"
+    """Where the per-run evaluations and the aggregate go."""
+    docs: str | None = None
+    """Also write the aggregate as ``<docs>.{md,json}`` and ``<docs>_frontier.png``."""
+    quick: bool = False
+    """Smoke run: 2 episodes per task, one threshold per rule, 4 latency observations."""
+
+
+def configs(args: Args, num_tokens: int) -> dict[str, int | DepthRule]:
+    """Name → a fixed prefix ``k`` or a depth rule."""
+    fixed = {f"k{k}": k for k in args.prefixes if k <= num_tokens}
+    rules = {f"confidence{t:g}": ConfidenceRule(t) for t in args.confidence}
+    rules |= {f"uncertain{t:g}": ConfidenceRule(t, stop_when="uncertain") for t in args.uncertain}
+    rules |= {f"refinement{t:g}": RefinementRule(t) for t in args.refinement}
+    return fixed | rules
+
+
+def visited_observations(agent: TokenAgent, count: int, seed: int) -> TensorDict:
+    """``count`` observation histories ``[count]`` visited by the agent's full-length policy (spread evenly over
+    its tasks and over one episode each)."""
+    rows = []
+    per_task = -(-count // len(agent.tasks))
+    for task in agent.tasks:
+        env = agent.make_env(task, seed=seed)
+        with set_exploration_type(ExplorationType.RANDOM), torch.inference_mode():
+            roll = env.rollout(10_000, agent.actor())
+        env.close()
+        pick = torch.linspace(0, roll.shape[0] - 1, per_task).round().long()
+        rows.append(roll[pick].select(keys.OBS_HISTORY, keys.TASK))
+    return torch.cat(rows)[:count].clone()
+
+
+def evaluate_run(args: Args, path: str, out: Path) -> dict:
+    """Every configuration of one run: its evaluation (cached per configuration) and latencies."""
+    agent = load_agent(path)
+    if not isinstance(agent, TokenAgent) or not agent.tokenizer.prefix_decodable:
+        raise ValueError(f"{path}: adaptive depth needs an agent with a prefix-decodable tokenizer (OAT), got "
+                         f"{type(agent).__name__} {getattr(agent.tokenizer, 'kind', '')}")
+    seed = agent.meta.get("seed", 0)
+    table = configs(args, agent.num_tokens)
+    results = {}
+    for name, how in table.items():
+        file = out / f"{name}.json"
+        if file.exists():
+            results[name] = json.loads(file.read_text())
+            continue
+        rule = how if isinstance(how, DepthRule) else None
+        r = evaluate_agent(agent, prefix=None if rule else how, depth=rule, episodes_per_task=args.episodes,
+                           num_envs=agent.meta.get("num_envs", 8), seed=seed, progress=False)
+        report.write_json(file, r)
+        results[name] = r
+        print(f"  {name}: success {r['success']:.3f}, {r['mean_tokens']:.2f} ids per decision ({r['seconds']:.0f} s)",
+              flush=True)
+    latency_file = out / "latency.json"
+    if latency_file.exists():
+        latency = json.loads(latency_file.read_text())
+    else:
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        obs = visited_observations(agent, args.latency_obs, seed)
+        latency = mean_decision_latency({name: (agent, how) for name, how in table.items()}, obs)
+        torch.set_num_threads(threads)
+        report.write_json(latency_file, latency)
+    return {"evaluations": results, "latency_ms": latency, "num_tokens": agent.num_tokens}
+
+
+def aggregate(per_run: dict[str, dict]) -> dict:
+    """Mean over runs per configuration: success with its interval, ids per decision, latency."""
+    names = list(next(iter(per_run.values()))["evaluations"])
+    full = f"k{next(iter(per_run.values()))['num_tokens']}"
+    rows = {}
+    for name in names:
+        evals = [run["evaluations"][name] for run in per_run.values()]
+        success = success_interval([counts_from_eval(e["success_by_task"], e["episodes"]) for e in evals])
+        latency = sum(run["latency_ms"][name] for run in per_run.values()) / len(per_run)
+        tokens_by_task = {}
+        for e in evals:
+            for task, counts in e["tokens_by_task"].items():
+                merged = tokens_by_task.setdefault(task, {})
+                for k, c in counts.items():
+                    merged[k] = merged.get(k, 0) + c
+        rows[name] = {"success": success, "mean_tokens": sum(e["mean_tokens"] for e in evals) / len(evals),
+                      "latency_ms": latency, "tokens_by_task": tokens_by_task,
+                      "tokens_by_decision": [e["tokens_by_decision"] for e in evals]}
+    for row in rows.values():
+        row["latency_share"] = row["latency_ms"] / rows[full]["latency_ms"] if full in rows else None
+    return {"configs": rows, "full": full}
+
+
+def markdown(table: dict, header: str) -> str:
+    lines = [header, "", "| configuration | success [95% interval] | ids per decision | latency ms | of k = K |",
+             "|---|---|---|---|---|"]
+    for name, row in table["configs"].items():
+        s = row["success"]
+        share = f"{row['latency_share']:.2f}" if row["latency_share"] is not None else "–"
+        lines.append(f"| {name} | {s['mean']:.3f} [{s['low']:.3f}, {s['high']:.3f}] | {row['mean_tokens']:.2f} | "
+                     f"{row['latency_ms']:.2f} | {share} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(table: dict, frontier: Path, histogram: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    rows = table["configs"]
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    labels = {"k": "fixed k", "confidence": "stop when confident", "uncertain": "stop when uncertain",
+              "refinement": "refinement rule"}
+    for group, marker, color in (("k", "o-", "C0"), ("confidence", "s", "C1"), ("uncertain", "D", "C3"),
+                                 ("refinement", "^", "C2")):
+        names = [n for n in rows if n.startswith(group) and (group != "k" or n[1:].isdigit())]
+        if not names:
+            continue
+        x = [rows[n]["latency_ms"] for n in names]
+        y = [rows[n]["success"]["mean"] for n in names]
+        err = [[y_ - rows[n]["success"]["low"] for n, y_ in zip(names, y, strict=True)],
+               [rows[n]["success"]["high"] - y_ for n, y_ in zip(names, y, strict=True)]]
+        ax.errorbar(x, y, yerr=err, fmt=marker, color=color, capsize=3,
+                    label=labels[group])
+        for n, x_, y_ in zip(names, x, y, strict=True):
+            ax.annotate(n.removeprefix(group) if group != "k" else n, (x_, y_), fontsize=7,
+                        textcoords="offset points", xytext=(3, 3))
+    ax.set(xlabel="mean decision latency, batch 1 (ms)", ylabel="success rate")
+    ax.legend(fontsize=8)
+    report.save_figure(fig, frontier)
+    adaptive = [n for n in rows if not n.startswith("k")]
+    tasks = list(rows[adaptive[0]]["tokens_by_task"]) if adaptive else []
+    fig, axes = plt.subplots(1, max(1, len(adaptive)), figsize=(2.6 * max(1, len(adaptive)), 2.8), squeeze=False)
+    for ax, name in zip(axes[0], adaptive, strict=False):
+        counts = rows[name]["tokens_by_task"]
+        lengths = sorted({int(k) for c in counts.values() for k in c})
+        for j, task in enumerate(tasks):
+            total = sum(counts[task].values())
+            ax.bar([i + 0.8 * j / len(tasks) for i in range(len(lengths))],
+                   [counts[task].get(str(k), 0) / total for k in lengths], width=0.8 / len(tasks), label=task)
+        ax.set_xticks(range(len(lengths)), [str(k) for k in lengths])
+        ax.set(title=name, xlabel="ids per decision", ylim=(0, 1))
+    axes[0][0].set_ylabel("share of decisions")
+    if tasks:
+        axes[0][0].legend(fontsize=6)
+    report.save_figure(fig, histogram)
+
+
+def main(args: Args) -> dict:
+    if args.quick:
+        args.episodes, args.latency_obs = 2, 4
+        args.confidence, args.uncertain = args.confidence[-1:], args.uncertain[-1:]
+        args.refinement = args.refinement[-1:]
+    out = Path(args.out)
+    per_run = {}
+    for path in args.runs:
+        name = Path(path).parent.name if Path(path).is_file() else Path(path).name
+        print(f"== {name}", flush=True)
+        per_run[name] = evaluate_run(args, path, out / name)
+    table = aggregate(per_run)
+    table |= {"runs": list(per_run), "episodes_per_task": args.episodes, "latency_obs": args.latency_obs,
+              "command": "python " + shlex.join(sys.argv), "machine": report.machine(),
+              "date": datetime.date.today().isoformat()}
+    header = (f"{len(per_run)} run(s) ({', '.join(per_run)}), {args.episodes} episodes per task each, "
+              f"latency over {args.latency_obs} visited observations at batch 1 ({table['machine']['cpu']})")
+    text = markdown(table, header)
+    print(text)
+    targets = [(out / "results", out / "frontier.png", out / "depth_by_task.png")]
+    if args.docs:
+        docs = Path(args.docs)
+        targets.append((docs, docs.with_name(docs.name + "_frontier.png"), docs.with_name(docs.name + "_by_task.png")))
+    for base, frontier, histogram in targets:
+        report.write_json(base.with_suffix(".json"), table)
+        report.write_text(base.with_suffix(".md"), text)
+        plot(table, frontier, histogram)
+    return table
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
