@@ -103,7 +103,7 @@ def main(args: Args) -> dict:
         args.eval_episodes = args.curve_episodes = 1
     options = {f.name: getattr(args, f.name) for f in fields(RLConfig) if hasattr(args, f.name)}
     try:
-        cfg = RLConfig(**options, max_seconds=60 * args.minutes, num_exec=agent.num_exec)
+        cfg = RLConfig(**options, max_seconds=60 * args.minutes)
     except ValueError as err:
         raise SystemExit(str(err)) from err
     k = cfg.num_tokens or tok.num_tokens
@@ -130,9 +130,9 @@ def main(args: Args) -> dict:
     if policy_path.exists():
         policy, record = TokenPolicy.load(policy_path).to(device), json.loads((out / "record.json").read_text())
     else:
-        record = finetune(policy, tok, agent.suite, tasks, cfg, seed=args.seed, checkpoint=out / "rl.ckpt",
-                          resume=args.resume, logger=logger, eval_every=args.eval_every, task_set=task_set,
-                          evaluate=lambda p: evaluate("curve", args.curve_episodes)["success"])
+        record = finetune(agent, cfg, tasks, seed=args.seed, checkpoint=out / "rl.ckpt", resume=args.resume,
+                          logger=logger, eval_every=args.eval_every,
+                          evaluate=lambda p: evaluate("curve", args.curve_episodes)["success"])  # in place
         report.write_json(out / "record.json", record)
         policy.save(policy_path)
         TokenAgent(tok, policy, suite=agent.suite, tasks=agent.tasks, num_exec=agent.num_exec,

@@ -8,6 +8,7 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.objectives.llm import MCAdvantage
 
 from torchrl_oat import keys
+from torchrl_oat.agent import TokenAgent
 from torchrl_oat.critic import make_critic
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.objectives import TokenPPOLoss, token_kl
@@ -29,13 +30,17 @@ def small_policy(tok, seed=0, **kw):
                        depth=1, **kw)
 
 
+def agent_of(policy, tok):
+    return TokenAgent(tok, policy, suite="metaworld", tasks=TASK, num_exec=8)
+
+
 def tiny_cfg(**kw):
     return RLConfig(**{"group_size": 2, "num_envs": 4, "trajs_per_iter": 4, "iterations": 1, "num_exec": 8,
                        "max_steps": 24, "parallel": False, "progress": False, **kw})
 
 
 def collect(policy, tok, cfg, batches=1):
-    env = rollout_env(policy, tok, "metaworld", TASK, cfg)
+    env = rollout_env(agent_of(policy, tok), TASK, cfg)
     collector = Collector(env, policy, frames_per_batch=cfg.num_envs, total_frames=-1,
                           trajs_per_batch=cfg.trajs_per_iter, traj_format="cat",
                           exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
@@ -97,17 +102,17 @@ def test_one_grpo_update_raises_the_rewarded_sequence_probability():
 def test_group_members_start_from_the_same_state(tok):
     policy = small_policy(tok)
     cfg = tiny_cfg(group_size=2, num_envs=4)
-    env = rollout_env(policy, tok, "metaworld", TASK, cfg)
+    env = rollout_env(agent_of(policy, tok), TASK, cfg)
     try:
         for _ in range(2):  # every member draws the same sequence of reset seeds
             td = env.reset()
             seeds, obs = td[GROUP_KEY], td[keys.OBS]
             assert seeds[0] == seeds[1] and seeds[2] == seeds[3] and seeds[0] != seeds[2]
             assert torch.equal(obs[0], obs[1]) and torch.equal(obs[2], obs[3]) and not torch.equal(obs[0], obs[2])
-        assert rollout_env(policy, tok, "metaworld", TASK, cfg, start=1).reset()[GROUP_KEY][0] != seeds[0]
+        assert rollout_env(agent_of(policy, tok), TASK, cfg, start=1).reset()[GROUP_KEY][0] != seeds[0]
     finally:
         env.close()
-    ppo = rollout_env(policy, tok, "metaworld", TASK, tiny_cfg(algo="ppo", num_envs=2))
+    ppo = rollout_env(agent_of(policy, tok), TASK, tiny_cfg(algo="ppo", num_envs=2))
     assert ppo.reset()[GROUP_KEY].unique().numel() == 2  # PPO: independent envs
     ppo.close()
 
@@ -128,12 +133,12 @@ def test_finetune_grpo_runs_checkpoints_and_resumes(tok, tmp_path):
     policy = small_policy(tok)
     cfg = tiny_cfg(iterations=2, reward="sum")  # sum: dense returns differ, so groups give updates
     ckpt = tmp_path / "rl.ckpt"
-    first = finetune(policy, tok, "metaworld", TASK, tiny_cfg(iterations=1, reward="sum"), checkpoint=ckpt)
+    first = finetune(agent_of(policy, tok), tiny_cfg(iterations=1, reward="sum"), checkpoint=ckpt)
     assert first["iteration"] == 1 and ckpt.exists()
     with pytest.raises(ValueError, match="another RL config"):
-        finetune(policy, tok, "metaworld", TASK, cfg, checkpoint=ckpt, resume=True)
-    record = finetune(small_policy(tok), tok, "metaworld", TASK, cfg, checkpoint=tmp_path / "b.ckpt")
-    resumed = finetune(small_policy(tok), tok, "metaworld", TASK, cfg, checkpoint=tmp_path / "b.ckpt", resume=True)
+        finetune(agent_of(policy, tok), cfg, checkpoint=ckpt, resume=True)
+    record = finetune(agent_of(small_policy(tok), tok), cfg, checkpoint=tmp_path / "b.ckpt")
+    resumed = finetune(agent_of(small_policy(tok), tok), cfg, checkpoint=tmp_path / "b.ckpt", resume=True)
     assert resumed["iteration"] == record["iteration"] == 2 and resumed["history"] == record["history"]
     assert record["history"][-1]["updates"] >= 1 and record["env_steps"] == 8 * 24
 
@@ -144,7 +149,7 @@ def test_finetune_ppo_on_a_prefix_with_evaluations():
                        encoder_depth=1, decoder_depth=1).eval()
     policy = small_policy(oat)
     calls = []
-    record = finetune(policy, oat, "metaworld", TASK, tiny_cfg(algo="ppo", reward="sum", iterations=2, num_tokens=2),
+    record = finetune(agent_of(policy, oat), tiny_cfg(algo="ppo", reward="sum", iterations=2, num_tokens=2),
                       evaluate=lambda p: calls.append(p.prefix) or 0.5, eval_every=1)
     assert [e["success"] for e in record["evals"]] == [0.5, 0.5] and calls == [2, 2]  # acting with k = 2
     assert "loss_critic" in record["history"][0] and record["history"][0]["updates"] >= 1
@@ -158,9 +163,9 @@ def test_bad_configs_raise(tok):
     with pytest.raises(ValueError, match="reward must be one of"):
         RLConfig(reward="shaped")
     with pytest.raises(ValueError, match="num_tokens=4"):
-        finetune(small_policy(tok), tok, "metaworld", TASK, tiny_cfg(num_tokens=4))  # Bin has no prefixes
-    with pytest.raises(ValueError, match="not all in the policy's task set"):
-        finetune(small_policy(tok), tok, "metaworld", ["box-close"], tiny_cfg(), task_set=TASK)
+        finetune(agent_of(small_policy(tok), tok), tiny_cfg(num_tokens=4))  # Bin has no prefixes
+    with pytest.raises(ValueError, match="not all in the agent's task set"):
+        finetune(agent_of(small_policy(tok), tok), tiny_cfg(), ["box-close"])
 
 
 def test_kl_penalty_and_critic():

@@ -23,11 +23,14 @@ Examples:
     >>> from torchrl_oat.normalize import ActionNormalizer
     >>> from torchrl_oat.tokenizers import BinTokenizer
     >>> tok = BinTokenizer(ActionNormalizer(-torch.ones(4), torch.ones(4)), horizon=8)
+    >>> from torchrl_oat.agent import TokenAgent
+    >>> from torchrl_oat.policy import TokenPolicy
     >>> policy = TokenPolicy(obs_dim=39, num_tasks=1, vocab_size=tok.vocab_size, num_tokens=tok.num_tokens,
     ...                      width=32, depth=1)
-    >>> cfg = RLConfig(group_size=2, num_envs=2, trajs_per_iter=2, iterations=1, num_exec=8, max_steps=16,
-    ...                parallel=False, progress=False)
-    >>> run = finetune(policy, tok, "metaworld", ["coffee-pull"], cfg)
+    >>> agent = TokenAgent(tok, policy, suite="metaworld", tasks=["coffee-pull"], num_exec=8)
+    >>> cfg = RLConfig(group_size=2, num_envs=2, trajs_per_iter=2, iterations=1, max_steps=16, parallel=False,
+    ...                progress=False)
+    >>> run = finetune(agent, cfg)   # agent.policy improves in place
     >>> run["iteration"], run["episodes"] >= 2, run["env_steps"] >= 32
     (1, True, True)
 """
@@ -55,15 +58,15 @@ from torchrl.objectives.llm import MCAdvantage
 from tqdm.auto import tqdm
 
 from torchrl_oat import keys
+from torchrl_oat.agent import TokenAgent
 from torchrl_oat.checkpoint import read_payload, write_atomic
 from torchrl_oat.critic import make_critic
 from torchrl_oat.device import module_device
 from torchrl_oat.envs import episode_seed, resolve_tasks
-from torchrl_oat.evaluation import make_eval_env
+from torchrl_oat.evaluation import on_cpu
 from torchrl_oat.objectives import TokenPPOLoss
-from torchrl_oat.policy import PrefixActor, TokenPolicy
-from torchrl_oat.tokenizers.base import ChunkTokenizer
-from torchrl_oat.transforms import REWARDS, OATDetokenize
+from torchrl_oat.policy import PrefixActor
+from torchrl_oat.transforms import REWARDS
 
 ALGOS = ("grpo", "ppo")
 RL_SEED = 2_000_003
@@ -115,8 +118,8 @@ class RLConfig:
     """Collect-and-update iterations."""
     max_seconds: float | None = None
     """Stop after this much training time (collection + updates, not the evaluations)."""
-    num_exec: int = 16
-    """``n``, actions executed per decision."""
+    num_exec: int | None = None
+    """``n``, actions executed per decision (default: the agent's)."""
     max_steps: int | None = None
     """Simulator steps per episode (default: the suite's)."""
     parallel: bool = True
@@ -139,19 +142,15 @@ class RLConfig:
             raise ValueError(f"clip_low must be in (0, 1) and clip_high > 0, got {self.clip_low}, {self.clip_high}")
 
 
-def rollout_env(policy: TokenPolicy, tokenizer: ChunkTokenizer, suite: str, tasks: Sequence[str], cfg: RLConfig,
-                *, seed: int = 0, start: int = 0, task_set: Sequence[str] | None = None) -> EnvBase:
-    """The batched training env (:func:`~torchrl_oat.evaluation.make_eval_env` with the RL reward): ``num_envs / G``
-    groups of ``G`` envs sharing one seed (GRPO; ``G = 1`` for PPO), ``tasks`` assigned to groups in turn (the
-    one-hot ranges over ``task_set``, default ``tasks``). ``start`` (the iteration a run (re)starts at) moves the
-    seed streams, so a resumed run does not replay the episodes it has seen."""
+def rollout_env(agent: TokenAgent, tasks: Sequence[str], cfg: RLConfig, *, seed: int = 0, start: int = 0) -> EnvBase:
+    """The batched training env (the agent's :meth:`~torchrl_oat.agent.Agent.make_env` with the RL reward and
+    ``cfg.num_tokens`` ids): ``num_envs / G`` groups of ``G`` envs sharing one seed (GRPO; ``G = 1`` for PPO),
+    ``tasks`` (some of the agent's) assigned to groups in turn. ``start`` (the iteration a run (re)starts at)
+    moves the seed streams, so a resumed run does not replay the episodes it has seen."""
     size = cfg.group_size if cfg.algo == "grpo" else 1
-    task_set = list(tasks) if task_set is None else list(task_set)
-    transform = partial(OATDetokenize, tokenizer, num_exec=cfg.num_exec, num_tokens=cfg.num_tokens,
-                        reward=cfg.reward)
-    factories = [partial(make_eval_env, suite, tasks[g % len(tasks)], tasks=task_set, transform=transform,
-                         obs_horizon=policy.obs_horizon, max_steps=cfg.max_steps,
-                         seed=episode_seed(RL_SEED + seed, g, start))
+    agent = on_cpu(agent)  # the envs decode on the CPU
+    factories = [partial(agent.make_env, tasks[g % len(tasks)], seed=episode_seed(RL_SEED + seed, g, start),
+                         prefix=cfg.num_tokens, num_exec=cfg.num_exec, reward=cfg.reward, max_steps=cfg.max_steps)
                  for g in range(cfg.num_envs // size) for _ in range(size)]
     if cfg.parallel:
         return ParallelEnv(len(factories), factories, mp_start_method="fork")
@@ -170,11 +169,9 @@ def trajectory_stats(batch: TensorDictBase) -> dict[str, float]:
 
 
 def finetune(
-    policy: TokenPolicy,
-    tokenizer: ChunkTokenizer,
-    suite: str,
-    tasks: str | Sequence[str],
+    agent: TokenAgent,
     cfg: RLConfig,
+    tasks: str | Sequence[str] | None = None,
     *,
     seed: int = 0,
     checkpoint: str | os.PathLike | None = None,
@@ -182,15 +179,14 @@ def finetune(
     logger=None,
     evaluate: Callable[[PrefixActor], float] | None = None,
     eval_every: int = 0,
-    task_set: str | Sequence[str] | None = None,
 ) -> dict:
-    """Fine-tune ``policy`` in place with GRPO or PPO on ``tasks``; returns the run's record.
+    """Fine-tune ``agent.policy`` in place with GRPO or PPO on ``tasks``; returns the run's record.
 
     Args:
-        policy: the policy to improve (e.g. a BC policy); it acts with ``cfg.num_tokens`` ids per decision.
-        tokenizer: decodes its ids in the envs.
-        suite, tasks: the simulator and the task set (the task one-hot ranges over it).
+        agent: the policy to improve (e.g. a BC agent; it acts with ``cfg.num_tokens`` ids per decision), its
+            tokenizer and env contract (suite, task set, executed actions).
         cfg: the hyper-parameters.
+        tasks: some of the agent's tasks to train on (default: all).
         seed: selects the training episodes.
         checkpoint: where to write the state after every iteration (policy, critic, optimiser, record).
         resume: continue from ``checkpoint`` if it exists.
@@ -198,16 +194,15 @@ def finetune(
         evaluate: called as ``evaluate(actor) -> success`` (the policy acting with k ids) every ``eval_every``
             iterations (the curve).
         eval_every: evaluation period in iterations (0: never).
-        task_set: the task set of the policy's one-hot, when ``tasks`` is a part of it (default: ``tasks``).
 
     Returns:
         ``{"iteration", "env_steps", "episodes", "seconds", "history": [per-iteration figures],
         "evals": [{"iteration", "env_steps", "success"}]}``.
     """
-    task_list = resolve_tasks(suite, tasks)
-    task_set = task_list if task_set is None else resolve_tasks(suite, task_set)
-    if not set(task_list) <= set(task_set):
-        raise ValueError(f"tasks {task_list} are not all in the policy's task set {task_set}")
+    policy, tokenizer = agent.policy, agent.tokenizer
+    task_list = agent.tasks if tasks is None else resolve_tasks(agent.suite, tasks)
+    if not set(task_list) <= set(agent.tasks):
+        raise ValueError(f"tasks {task_list} are not all in the agent's task set {agent.tasks}")
     k = cfg.num_tokens or policy.num_tokens
     if not 1 <= k <= policy.num_tokens or k not in tokenizer.prefix_lengths:
         raise ValueError(f"num_tokens={k}: the policy writes 1..{policy.num_tokens} ids and {tokenizer.kind} "
@@ -244,9 +239,7 @@ def finetune(
     if cfg.algo == "grpo":
         advantage = MCAdvantage(cfg.group_size, prompt_key=GROUP_KEY, trajectory_return="sum",
                                 keep_return_bounds=(0.0, 1.0) if cfg.reward == "success" else None)
-    env_tokenizer = tokenizer if module_device(tokenizer).type == "cpu" else copy.deepcopy(tokenizer).cpu()
-    env = rollout_env(policy, env_tokenizer, suite, task_list, cfg, seed=seed, start=record["iteration"],
-                      task_set=task_set)
+    env = rollout_env(agent, task_list, cfg, seed=seed, start=record["iteration"])
     collector = Collector(env, policy.with_prefix(k), frames_per_batch=cfg.num_envs, total_frames=-1,
                           trajs_per_batch=cfg.trajs_per_iter, traj_format="cat",
                           exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False,
