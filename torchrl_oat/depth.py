@@ -68,8 +68,6 @@ class DepthRule:
             size; ``K`` is always the last.
     """
 
-    name = "rule"
-
     def __init__(self, threshold: float, lengths: Sequence[int] | None = None):
         self.threshold = float(threshold)
         self.lengths = None if lengths is None else tuple(sorted({int(k) for k in lengths}))
@@ -117,8 +115,6 @@ class ConfidenceRule(DepthRule):
         lengths: the allowed lengths (default ``1, 2, 4, .. K``).
     """
 
-    name = "confidence"
-
     def __init__(self, threshold: float, measure: str = "max_prob", stop_when: str = "confident",
                  lengths: Sequence[int] | None = None):
         if measure not in MEASURES:
@@ -148,8 +144,6 @@ class RefinementRule(DepthRule):
         threshold: ``δ``.
         lengths: the allowed lengths (default ``1, 2, 4, .. K``).
     """
-
-    name = "refinement"
 
     def __init__(self, threshold: float, lengths: Sequence[int] | None = None):
         super().__init__(threshold, lengths)

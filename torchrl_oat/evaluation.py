@@ -231,34 +231,27 @@ def decision_latency(agent, observation: TensorDict, *, prefix: int | None = Non
     return 1000.0 * float(torch.tensor(times).median())
 
 
-def latency_by_prefix(configs: dict, observation: TensorDict, *, rounds: int = 5,
-                      repeats: int = 20) -> dict[str, float]:
-    """Median decision latency (ms) of several ``name: (agent, k)`` configurations, measured
-    round-robin (``rounds`` times ``repeats`` decisions each) so that load drifts on a shared machine affect
-    them alike; the median is taken over all decisions of a configuration."""
+def latency_by_prefix(configs: dict, observation: TensorDict, *, rounds: int = 5, repeats: int = 20,
+                      warmup: int = 2) -> dict[str, float]:
+    """Median decision latency (ms) at the batch of ``observation`` of several ``name: (agent, k_or_rule)``
+    configurations (a fixed prefix ``k``, or a :class:`~torchrl_oat.depth.DepthRule`), measured round-robin
+    (``rounds`` times ``repeats`` decisions each) so that load drifts on a shared machine affect them alike;
+    the median is taken over the rounds' medians."""
+    from torchrl_oat.depth import DepthRule
+
     samples = {name: [] for name in configs}
     for _ in range(rounds):
-        for name, (agent, k) in configs.items():
-            samples[name].append(decision_latency(agent, observation, prefix=k, repeats=repeats, warmup=2))
+        for name, (agent, how) in configs.items():
+            rule = how if isinstance(how, DepthRule) else None
+            samples[name].append(decision_latency(agent, observation, prefix=None if rule else how, depth=rule,
+                                                  repeats=repeats, warmup=warmup))
     return {name: float(torch.tensor(v).median()) for name, v in samples.items()}
 
 
 def mean_decision_latency(configs: dict, observations: TensorDict, *, rounds: int = 3,
                           repeats: int = 5) -> dict[str, float]:
-    """Mean over the rows of ``observations [N]`` of each row's median batch-1 decision latency (ms), for several
-    ``name: (agent, k_or_rule)`` configurations (a fixed prefix ``k``, or a :class:`~torchrl_oat.depth.DepthRule`),
-    measured round-robin (``rounds`` passes over the rows) so that load drifts affect them alike."""
-    from torchrl_oat.depth import DepthRule
-
-    samples = {name: [[] for _ in range(observations.shape[0])] for name in configs}
-    for _ in range(rounds):
-        for row in range(observations.shape[0]):
-            obs = observations[row : row + 1]
-            for name, (agent, how) in configs.items():
-                rule = how if isinstance(how, DepthRule) else None
-                prefix = None if rule is not None else how
-                samples[name][row].append(decision_latency(agent, obs, prefix=prefix, depth=rule, repeats=repeats,
-                                                           warmup=1))
-    return {name: float(torch.tensor([torch.tensor(r).median() for r in rows]).mean())
-            for name, rows in samples.items()}
-
+    """Mean over the rows of ``observations [N]`` of each row's batch-1 :func:`latency_by_prefix` (ms): what an
+    adaptive rule costs, whose depth depends on the observation."""
+    rows = [latency_by_prefix(configs, observations[r : r + 1], rounds=rounds, repeats=repeats, warmup=1)
+            for r in range(observations.shape[0])]
+    return {name: sum(row[name] for row in rows) / len(rows) for name in configs}
