@@ -43,9 +43,9 @@ from torchrl_oat.windows import DemoWindows
 @dataclass
 class Args:
     suite: str = "metaworld"
-    """metaworld or robosuite."""
+    """metaworld, robosuite or dm_control."""
     tasks: str = "mt4"
-    """A task set (mt4, robomimic) or a comma-separated list of tasks."""
+    """A task set (mt4; robomimic, all; scripted) or a comma-separated list of tasks."""
     demos_per_task: int = 50
     """Successful expert demonstrations per task (the paper's setting: 50)."""
     demo_styles: int = 1
@@ -71,6 +71,9 @@ class Args:
     """Prefix lengths k to evaluate (prefix-decodable tokenizers; the others are evaluated at their full length)."""
     num_envs: int = 8
     """Envs stepped together during evaluation (ParallelEnv workers)."""
+    balance_tasks: bool | None = None
+    """Training batches weigh every task the same (default: when the tasks' window counts differ by over 2x,
+    e.g. dm_control's scripted set; MetaWorld MT4 stays uniform over windows)."""
     num_exec: int = 16
     """Actions executed per decision (of the 32 in a chunk)."""
     greedy: bool = False
@@ -135,7 +138,7 @@ def main(args: Args) -> dict:
                          f"{args.demo_styles}: pass another --demos-dir")
     print(f"demos: {meta['num_episodes']} episodes, {meta['num_transitions']} transitions in {demos_dir}")
     torch.manual_seed(args.seed)  # after the demos: a run that generates them trains as one that loads them
-    windows = DemoWindows(demos, seed=args.seed)
+    windows = DemoWindows(demos, seed=args.seed, balance_tasks=args.balance_tasks)
     small = {"width": 32, "depth": 1} if args.quick else {}
     # training seconds per stage, kept across resumed runs (a skipped stage keeps the time it took)
     seconds_path = out / "train_seconds.json"
@@ -225,6 +228,7 @@ def main(args: Args) -> dict:
         "wall_s": time.perf_counter() - start,
         "train_seconds": seconds,
         "policy_steps": args.policy_steps,
+        "balanced_tasks": windows.balance_tasks,
         "config": asdict(args),
         "versions": package_versions(),
         "machine": machine,

@@ -40,6 +40,8 @@ class Args:
     """Chunk length H."""
     seed: int = 0
     """Seeds the split, the initialisation and the batches."""
+    balance_tasks: bool | None = None
+    """Batches weigh every task the same (default: when the tasks' window counts differ by over 2x)."""
     bf16: bool = True
     """bf16 autocast (faster on this CPU)."""
     resume: bool = False
@@ -53,7 +55,8 @@ def main(args: Args) -> None:
         raise SystemExit(f"--tokenizer must be one of {', '.join(KINDS)}, got {args.tokenizer!r}")
     torch.manual_seed(args.seed)
     out = Path(args.out)
-    windows = DemoWindows(load_demos(args.demos), horizon=args.horizon, seed=args.seed)
+    windows = DemoWindows(load_demos(args.demos), horizon=args.horizon, seed=args.seed,
+                          balance_tasks=args.balance_tasks)
     overrides = {"bf16": args.bf16} | ({"steps": args.steps} if args.steps else {}) | (
         {"steps": 20, "warmup": 5} if args.quick else {})
     model = {"width": 32, "encoder_depth": 1, "decoder_depth": 1} if args.quick and args.tokenizer in (

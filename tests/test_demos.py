@@ -113,8 +113,9 @@ def test_foreign_directories_are_refused(tmp_path):
 
 
 @pytest.mark.parametrize(("suite", "tasks", "message"), [
-    ("dm_control", "point_mass-easy", "no scripted expert for dm_control task point_mass-easy; dm_control has no"),
-    ("robosuite", "lift,stack", "no scripted expert for robosuite task stack; experts exist for lift, can, square"),
+    ("dm_control", "point_mass-easy,cheetah-run",
+     "no scripted expert for dm_control task cheetah-run; experts exist for point_mass-easy, reacher-easy, cartpole-b"),
+    ("dm_control", "walker-walk,cheetah-run", "no scripted expert for dm_control tasks walker-walk, cheetah-run"),
 ])
 def test_tasks_without_an_expert_are_refused_by_name_before_anything_is_written(tmp_path, suite, tasks, message):
     with pytest.raises(ValueError, match=message):

@@ -129,3 +129,37 @@ def test_reset_seed_reaches_the_env_through_transforms_and_batched_envs():
     td = batched.reset(TensorDict({"reset_seed": torch.stack([seed, seed + 1])}, [2]))
     assert torch.equal(td["observation"][0], expected) and td["reset_seed"].tolist() == [1234, 1235]
     batched.close()
+
+
+def test_dm_control_success_is_a_reward_held_for_some_steps():
+    from torchrl_oat.envs.dmc import SUCCESS, RewardHold
+
+    hold = RewardHold(0.8, 3)
+    assert hold.flags([0.9, 0.9, 0.7, 0.8, 0.85, 1.0, 1.0, 0.1]) == [False] * 5 + [True, True, False]
+    assert hold.flags([0.79] * 10) == [False] * 10
+    assert SUCCESS["cartpole-balance"].hold == 500
+    with pytest.raises(ValueError, match="hold must be >= 1"):
+        RewardHold(0.5, 0)
+
+
+def test_dm_control_env_reports_its_criterion_and_restores_reset_seeds():
+    env = make_env("dm_control", "reacher-easy", seed=0, max_steps=30)
+    first = env.reset()
+    env.reset()
+    again = env.reset(TensorDict({"reset_seed": first["reset_seed"]}))
+    assert torch.equal(again["observation"], first["observation"])
+    # the flags the env reports follow the backend's criterion over the rewards it reports
+    rewards, flags, td = [], [], again
+    for _ in range(30):
+        td = env.step(td.set("action", torch.full((2,), 0.3)))["next"]
+        rewards.append(td["reward"].item())
+        flags.append(td["success"].item())
+    assert flags == env.backend.success.flags(rewards)
+
+
+def test_dm_control_task_set_pads_observation_and_action():
+    env = make_env("dm_control", "cartpole-balance", tasks="scripted", seed=0, max_steps=5)
+    check_env_specs(env)
+    td = env.rollout(5)
+    assert td["observation"].shape == (5, 6) and td["action"].shape == (5, 2)
+    assert (td["observation"][:, 5:] == 0).all() and td["task"][0].tolist() == [0.0, 0.0, 1.0]

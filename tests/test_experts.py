@@ -23,11 +23,24 @@ def test_metaworld_expert_succeeds(task):
     assert _success_rate("metaworld", task, 3, 200) >= 2 / 3
 
 
-@pytest.mark.parametrize("task", ["lift", "can", "square"])
+@pytest.mark.parametrize("task", ["lift", "can", "square", "stack"])
 def test_robosuite_waypoint_expert_succeeds(task):
     assert _success_rate("robosuite", task, 2, 400) >= 0.5
 
 
-def test_no_expert_for_stack():
-    with pytest.raises(ValueError, match="experts exist for lift, can, square"):
-        make_expert(make_env("robosuite", "stack"))
+@pytest.mark.parametrize(("task", "max_steps"), [("point_mass-easy", 300), ("reacher-easy", 100),
+                                                 ("cartpole-balance", 520)])
+def test_dm_control_lqr_expert_succeeds(task, max_steps):
+    assert _success_rate("dm_control", task, 3, max_steps) == 1.0
+
+
+def test_dm_control_expert_in_a_task_set_writes_the_padded_action():
+    env = make_env("dm_control", "cartpole-balance", tasks="scripted", seed=0)
+    expert = make_expert(env)
+    action = expert(env.reset())["action"]
+    assert action.shape == (2,) and action[1] == 0.0 and action[0] != 0.0
+
+
+def test_a_task_without_an_expert_is_refused_by_name():
+    with pytest.raises(ValueError, match="no dm_control expert for task 'cheetah-run'; experts exist for point_mass"):
+        make_expert(make_env("dm_control", "cheetah-run"))

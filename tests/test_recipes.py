@@ -180,6 +180,23 @@ def test_bc_oat_quick_continuous_baseline(tmp_path):
     assert list(results["success_by_prefix"]) == ["chunk"] and results["tokens_per_chunk"] is None
 
 
+def test_bc_oat_quick_on_robosuite_stack(tmp_path):
+    out = tmp_path / "stack"
+    run("recipes/bc_oat.py", "--quick", "--suite", "robosuite", "--tasks", "stack", "--out", str(out),
+        "--demos-dir", str(tmp_path / "d"), "--prefixes", "8", "--num-envs", "1")
+    results = json.loads((out / "results.json").read_text())
+    assert list(results["success_by_prefix_by_task"]["8"]) == ["stack"] and results["expert_success"]["stack"] > 0
+
+
+def test_bc_oat_quick_on_dm_control(tmp_path):
+    out = tmp_path / "dmc"
+    run("recipes/bc_oat.py", "--quick", "--suite", "dm_control", "--tasks", "scripted", "--out", str(out),
+        "--demos-dir", str(tmp_path / "d"), "--prefixes", "2", "8")
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["success_by_prefix_by_task"]["8"]) == {"point_mass-easy", "reacher-easy", "cartpole-balance"}
+    assert results["expert_success"]["reacher-easy"] == 1.0
+
+
 @pytest.mark.parametrize(("flags", "message"), [(["--tokenizer", "vq"], "--tokenizer must be one of"),
                                                (["--device", "tpu"], "not a torch device name"),
                                                (["--objective", "paper"], "--objective must be default or"),
@@ -314,3 +331,16 @@ def test_benchmark_depth_quick(bc_quick_run, tmp_path):
     assert (out / "frontier.png").exists() and (out / "depth_by_task.png").exists() and "| k8 |" in printed
     again = run("recipes/benchmark_depth.py", "--quick", "--runs", str(run_dir), "--out", str(out))
     assert "confidence0.9: success" not in again, "every evaluation was cached"
+
+
+def test_export_import_then_train_on_imported_demos(tmp_path):
+    run("recipes/generate_demos.py", "--suite", "dm_control", "--tasks", "point_mass-easy", "--episodes", "2",
+        "--out", str(tmp_path / "gen"), "--export", "robomimic")
+    printed = run("recipes/import_demos.py", "--in", str(tmp_path / "gen.hdf5"), "--out", str(tmp_path / "imported"))
+    assert "of dm_control point_mass-easy" in printed
+    run("recipes/bc_oat.py", "--quick", "--suite", "dm_control", "--tasks", "point_mass-easy", "--out",
+        str(tmp_path / "run"), "--demos-dir", str(tmp_path / "imported"), "--prefixes", "8")
+    assert (tmp_path / "run" / "results.json").exists()
+    proc = subprocess.run([sys.executable, "recipes/import_demos.py", "--in", str(tmp_path / "gen"), "--out",
+                           str(tmp_path / "x")], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "import_demos:" in proc.stderr

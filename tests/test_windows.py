@@ -45,3 +45,25 @@ def test_demo_windows_buffer_batches(mw_demos):
     assert torch.isin(batch["episode"], torch.tensor(windows.train_episodes)).all()
     with pytest.raises(ValueError, match="split must be"):
         windows.buffer("test")
+
+
+def test_task_balanced_batches_weigh_every_task_the_same(mw_demos):
+    windows = DemoWindows(mw_demos, val_fraction=0.25, balance_tasks=True)
+    counts = torch.bincount(windows.train["task_id"])
+    # make task 0 dominate the stored rows: 10 copies of its windows
+    windows.train = torch.cat([windows.train[windows.train["task_id"] == 0]] * 10 + [windows.train])
+    torch.manual_seed(0)
+    drawn = windows.buffer("train", batch_size=4000).sample()["task_id"]
+    assert abs((drawn == 0).float().mean().item() - 0.5) < 0.03, "each of the two tasks half the time"
+    windows.balance_tasks = False
+    drawn = windows.buffer("train", batch_size=4000).sample()["task_id"]
+    share = (11 * counts[0] / (11 * counts[0] + counts[1])).item()
+    assert abs((drawn == 0).float().mean().item() - share) < 0.03, "uniform over windows"
+
+
+def test_balance_tasks_defaults_to_the_imbalance_of_the_demos(mw_demos):
+    windows = DemoWindows(mw_demos, val_fraction=0.25)
+    counts = torch.bincount(windows.train["task_id"]).float()
+    assert windows.task_imbalance == pytest.approx((counts.max() / counts.min()).item())
+    assert windows.balance_tasks == (windows.task_imbalance > 2.0)
+    assert DemoWindows(mw_demos, val_fraction=0.25, balance_tasks=True).balance_tasks

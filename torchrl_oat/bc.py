@@ -110,7 +110,8 @@ def train_policy(
     """
     policy = build_policy(windows, tokenizer, **policy_overrides).to(resolve_device(device))
     normalizer = getattr(policy, "action_normalizer", None)  # the continuous policy's own statistics
-    buffer = sample_buffer(bc_data(windows, tokenizer, normalizer=normalizer), batch_size=batch_size)
+    buffer = sample_buffer(bc_data(windows, tokenizer, normalizer=normalizer), batch_size=batch_size,
+                           balance=windows.balance_tasks)
     val = bc_data(windows, tokenizer, "val", normalizer=normalizer)[:2048] if windows.val.shape[0] else None
     loss = bc_loss(policy)
 

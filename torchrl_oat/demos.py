@@ -147,7 +147,7 @@ def generate_demos(
     """Roll the scripted experts out and write the successful episodes to ``out``.
 
     Args:
-        suite: ``"metaworld"`` or ``"robosuite"``.
+        suite: ``"metaworld"``, ``"robosuite"`` or ``"dm_control"``.
         tasks: a task set name (``"mt4"``), a comma-separated list or a sequence of task names.
         episodes: successful episodes to keep per task.
         out: the demo directory to create.
@@ -227,17 +227,30 @@ def generate_demos(
         "env_steps_per_s": env_steps / max(elapsed, 1e-9),
         "versions": package_versions(),
     }
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(data.shape[0]))
-    buffer.extend(data)
-    if (partial / "buffer").exists():
-        shutil.rmtree(partial / "buffer")
-    buffer.dumps(partial / "buffer")
-    (partial / "meta.json").write_text(json.dumps(meta, indent=2))
     shutil.rmtree(partial / "shards")
     (partial / "config.json").unlink()
+    return write_demos(data, meta, out, work_dir=partial)
+
+
+def write_demos(data: TensorDict, meta: dict, out: str | os.PathLike, *, work_dir: Path | None = None) -> Demos:
+    """Write transitions ``data [N]`` and ``meta`` as the demo directory ``out``, atomically.
+
+    The directory is assembled in ``work_dir`` (default ``OUT.partial``) and renamed to ``out`` once complete,
+    replacing an existing ``out``. Returns the :class:`Demos` read back from disk.
+    """
+    out = Path(out)
+    work_dir = out.with_name(out.name + ".partial") if work_dir is None else work_dir
+    work_dir.mkdir(parents=True, exist_ok=True)
+    check_finite(data, f"demos for {out}")
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(data.shape[0]))
+    buffer.extend(data)
+    if (work_dir / "buffer").exists():
+        shutil.rmtree(work_dir / "buffer")
+    buffer.dumps(work_dir / "buffer")
+    (work_dir / "meta.json").write_text(json.dumps({**meta, "format_version": FORMAT_VERSION}, indent=2))
     if out.exists():
         shutil.rmtree(out)
-    os.replace(partial, out)  # the directory appears complete, or not at all
+    os.replace(work_dir, out)  # the directory appears complete, or not at all
     return load_demos(out)
 
 

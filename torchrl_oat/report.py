@@ -59,17 +59,24 @@ def save_figure(fig, path: str | os.PathLike) -> None:
     os.replace(tmp, path)
 
 
+def expert_mean(results: dict) -> float | None:
+    """The experts' mean success over tasks (``None`` for imported demos, whose expert is unknown)."""
+    known = [s for s in results["expert_success"].values() if s is not None]
+    return sum(known) / len(known) if len(known) == len(results["expert_success"]) else None
+
+
 def results_table(results: dict) -> str:
     """One markdown row per evaluated ``k``: mean success with its binomial standard error, its share of the
-    experts' mean, per task, latency."""
-    expert = sum(results["expert_success"].values()) / len(results["expert_success"])
+    experts' mean (– when unknown), per task, latency."""
+    expert = expert_mean(results)
     tasks = list(next(iter(results["success_by_prefix_by_task"].values())))
     lines = ["| k | success | ± s.e. | of expert | " + " | ".join(tasks) + " | latency ms |",
              "|---" * (len(tasks) + 5) + "|"]
     for k, success in results["success_by_prefix"].items():
         per_task = " | ".join(f"{results['success_by_prefix_by_task'][k][t]:.2f}" for t in tasks)
         se = math.sqrt(success * (1 - success) / results["episodes_by_prefix"][k])
-        lines.append(f"| {k} | {success:.3f} | {se:.3f} | {success / expert:.2f} | {per_task} | "
+        share = f"{success / expert:.2f}" if expert else "–"
+        lines.append(f"| {k} | {success:.3f} | {se:.3f} | {share} | {per_task} | "
                      f"{results['latency_ms_by_prefix'][k]:.2f} |")
     return "\n".join(lines) + "\n"
 
@@ -79,8 +86,9 @@ def plot_success_latency(results: dict, path: str | os.PathLike) -> None:
     names = list(results["success_by_prefix"])
     fig, (left, right) = plt.subplots(1, 2, figsize=(8, 3.2))
     left.plot(names, [results["success_by_prefix"][k] for k in names], "o-")
-    expert = sum(results["expert_success"].values()) / len(results["expert_success"])
-    left.axhline(expert, color="gray", linestyle="--", label="expert")
+    expert = expert_mean(results)
+    if expert is not None:
+        left.axhline(expert, color="gray", linestyle="--", label="expert")
     left.set(xlabel="tokens k", ylabel="success rate", ylim=(0, 1.05))
     left.legend()
     right.plot(names, [results["latency_ms_by_prefix"][k] for k in names], "o-", color="C1")

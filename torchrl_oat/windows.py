@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, RandomSampler, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.envs import ActionChunkTransform, CatFrames, Transform
 
 from torchrl_oat import keys
@@ -93,6 +94,11 @@ def _episode_starts(data: TensorDict) -> torch.Tensor:
     return torch.cat([torch.ones(1, dtype=torch.bool), ep[1:] != ep[:-1]])
 
 
+IMBALANCE = 2.0
+"""``balance_tasks=None`` balances the tasks when the largest has more than this many times the train windows
+of the smallest (MetaWorld MT4: 1.5, uniform; dm_control's scripted set: 17, balanced)."""
+
+
 class DemoWindows:
     """Windows over a demo set with an episode-level train/val split.
 
@@ -102,6 +108,9 @@ class DemoWindows:
         horizon: ``H``, actions per chunk (default 32).
         val_fraction: share of each task's episodes held out for validation.
         seed: seeds the split.
+        balance_tasks: draw training batches so that every task weighs the same (:class:`TaskBalancedSampler`)
+            rather than uniformly over windows, where long episodes weigh more. ``None``: when the tasks' train
+            window counts differ by more than :data:`IMBALANCE` times.
 
     Attributes:
         train, val: the windows of the train and validation episodes (TensorDicts ``[N_split]``).
@@ -110,7 +119,7 @@ class DemoWindows:
     """
 
     def __init__(self, demos: Demos, *, obs_horizon: int = 2, horizon: int = 32, val_fraction: float = 0.1,
-                 seed: int = 0):
+                 seed: int = 0, balance_tasks: bool | None = None):
         self.obs_horizon, self.horizon = obs_horizon, horizon
         self.suite: str | None = demos.meta.get("suite")
         """The simulator suite the demos come from (``None`` if the demos do not say)."""
@@ -119,6 +128,12 @@ class DemoWindows:
         in_train = torch.isin(windows[keys.EPISODE], torch.tensor(self.train_episodes))
         self.train, self.val = windows[in_train], windows[~in_train]
         self.train_actions = demos.data[keys.ACTION][in_train]
+        counts = torch.bincount(self.train[keys.TASK_ID])
+        counts = counts[counts > 0]
+        self.task_imbalance = float(counts.max() / counts.min()) if len(counts) else 1.0
+        """Largest over smallest train window count per task."""
+        self.balance_tasks = self.task_imbalance > IMBALANCE if balance_tasks is None else balance_tasks
+        """Whether training batches weigh every task the same."""
 
     def buffer(self, split: str = "train", *, batch_size: int = 256,
                transform: Transform | None = None) -> TensorDictReplayBuffer:
@@ -131,15 +146,61 @@ class DemoWindows:
             raise ValueError(f"split must be 'train' or 'val', got {split!r}")
         if windows.shape[0] == 0:
             raise ValueError(f"the {split} split has no windows")
-        return sample_buffer(windows, batch_size=batch_size, transform=transform)
+        return sample_buffer(windows, batch_size=batch_size, transform=transform, balance=self.balance_tasks)
 
 
-def sample_buffer(data: TensorDict, *, batch_size: int, transform: Transform | None = None) -> TensorDictReplayBuffer:
-    """A replay buffer holding ``data [N]`` in memory that samples ``batch_size`` random rows (with replacement).
+class TaskBalancedSampler(Sampler):
+    """Draws rows with replacement so that every task is drawn equally often, rows uniformly within a task.
+
+    (TorchRL's ``PrioritizedSampler`` would do it with per-row priorities, but needs a compiled sum tree that
+    the CPU wheel does not ship; the weights here never change, so ``torch.multinomial`` is all it takes.)
+
+    Args:
+        task_ids: ``[N]`` the task of each stored row.
+
+    Examples:
+        >>> sampler = TaskBalancedSampler(torch.tensor([0] * 90 + [1] * 10))
+        >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+        <torch._C.Generator object at ...>
+        >>> index, _ = sampler.sample(None, 10000)
+        >>> round((index >= 90).float().mean().item(), 1)
+        0.5
+    """
+
+    def __init__(self, task_ids: torch.Tensor):
+        super().__init__()
+        counts = torch.bincount(task_ids)
+        self.weights = 1.0 / counts[task_ids].double()  # [N]
+
+    def sample(self, storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        return torch.multinomial(self.weights, batch_size, replacement=True), {}
+
+    # the weights derive from the data the buffer is built with: no state of its own to save or restore
+    def _empty(self) -> None:
+        pass
+
+    def dumps(self, path) -> None:
+        pass
+
+    def loads(self, path) -> None:
+        pass
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        pass
+
+
+def sample_buffer(data: TensorDict, *, batch_size: int, transform: Transform | None = None,
+                  balance: bool = False) -> TensorDictReplayBuffer:
+    """A replay buffer holding ``data [N]`` in memory that samples ``batch_size`` random rows (with replacement);
+    ``balance``: every task (the ``task`` one-hot) equally often (:class:`TaskBalancedSampler`).
 
     Sampling draws from torch's global generator: seed it (``torch.manual_seed``) for reproducible batches.
     """
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(data.shape[0]), sampler=RandomSampler(),
+    sampler = TaskBalancedSampler(data[keys.TASK].argmax(-1)) if balance else RandomSampler()
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(data.shape[0]), sampler=sampler,
                                     batch_size=batch_size, transform=transform)
     buffer.extend(data)
     return buffer

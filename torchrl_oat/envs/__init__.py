@@ -13,12 +13,12 @@ Examples:
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 
 import numpy as np
 from torchrl.envs import EnvBase
 
+from torchrl_oat.envs import dmc as _dmc
 from torchrl_oat.envs import metaworld as _mw
 from torchrl_oat.envs import robosuite as _rs
 from torchrl_oat.envs.task_env import TaskEnv
@@ -29,7 +29,7 @@ DEFAULT_MAX_STEPS = {"metaworld": 200, "robosuite": 400, "dm_control": 1000}
 TASK_SETS = {
     "metaworld": {"mt4": _mw.MT4},
     "robosuite": {"robomimic": _rs.ROBOMIMIC, "all": tuple(_rs.TASKS)},
-    "dm_control": {},
+    "dm_control": {"scripted": _dmc.SCRIPTED},
 }
 
 
@@ -45,18 +45,14 @@ def valid_tasks(suite: str) -> tuple[str, ...]:
         return _mw.all_tasks()
     if suite == "robosuite":
         return tuple(_rs.TASKS)
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    from dm_control import suite as dmc
-
-    return tuple(f"{d}-{t}" for d, t in dmc.ALL_TASKS)
+    return _dmc.all_tasks()
 
 
 def canonical_task(suite: str, task: str) -> str:
     """Normalise a task's spelling and check it exists; an unknown name raises with the valid names."""
     _check_suite(suite)
-    name = {"metaworld": _mw.canonical_task, "robosuite": _rs.canonical_task}.get(suite, lambda t: t)(task)
-    if suite == "dm_control":
-        name = name.replace("/", "-", 1)
+    name = {"metaworld": _mw.canonical_task, "robosuite": _rs.canonical_task,
+            "dm_control": _dmc.canonical_task}[suite](task)
     valid = valid_tasks(suite)
     if name not in valid:
         sets = f" or a task set ({', '.join(TASK_SETS[suite])})" if TASK_SETS[suite] else ""
@@ -102,20 +98,19 @@ def make_env(
         suite: ``"metaworld"``, ``"robosuite"`` or ``"dm_control"``.
         task: the task (``"box-close"``, ``"lift"``, ``"cheetah-run"``...).
         seed: seeds the env's reset-seed generator (see :class:`~torchrl_oat.envs.task_env.TaskEnv`).
-        tasks: the task set the ``task`` one-hot ranges over (default: ``[task]``). For robosuite the
-            observation is zero-padded to the largest observation in the set.
+        tasks: the task set the ``task`` one-hot ranges over (default: ``[task]``). For robosuite and
+            dm_control the observation is zero-padded to the largest observation in the set; for dm_control
+            the action too (a task reads the first entries it has).
         max_steps: episodes are truncated after this many steps (default ``DEFAULT_MAX_STEPS[suite]``;
             MetaWorld allows at most 500).
-        success_hold: terminate once success held this many steps (``None``: never). Not for dm_control.
+        success_hold: terminate once success held this many steps (``None``: never). dm_control's success
+            is itself a reward held for some steps (:data:`torchrl_oat.envs.dmc.SUCCESS`).
 
     Returns:
-        A :class:`TaskEnv` (MetaWorld, robosuite) or a transformed ``DMControlEnv`` with a float32
-        ``observation`` vector and float32 actions.
+        A :class:`TaskEnv`.
     """
     task = canonical_task(suite, task)
     max_steps = DEFAULT_MAX_STEPS[suite] if max_steps is None else max_steps
-    if suite == "dm_control":
-        return _make_dm_control(task, seed=seed, max_steps=max_steps)
     task_set = [task] if tasks is None else resolve_tasks(suite, tasks)
     if task not in task_set:
         raise ValueError(f"task {task!r} is not in its task set {task_set}")
@@ -123,9 +118,13 @@ def make_env(
         if max_steps > _mw.MAX_PATH_LENGTH:
             raise ValueError(f"MetaWorld episodes last at most {_mw.MAX_PATH_LENGTH} steps, got {max_steps}")
         backend, obs_dim = _mw.MetaWorldBackend(task), _mw.MetaWorldBackend.obs_dim
-    else:
+        action_dim = backend.action_dim
+    elif suite == "robosuite":
         backend = _rs.RobosuiteBackend(task)
-        obs_dim = max(_rs.OBS_DIMS[t] for t in task_set)
+        obs_dim, action_dim = max(_rs.OBS_DIMS[t] for t in task_set), backend.action_dim
+    else:
+        backend = _dmc.DMControlBackend(task)
+        obs_dim, action_dim = (max(d) for d in zip(*(_dmc.dims(t) for t in task_set), strict=True))
     return TaskEnv(
         backend,
         task=task,
@@ -134,27 +133,9 @@ def make_env(
         max_steps=max_steps,
         success_hold=success_hold,
         obs_dim=obs_dim,
+        action_dim=action_dim,
         seed=seed,
     )
-
-
-def _make_dm_control(task: str, *, seed: int, max_steps: int) -> EnvBase:
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    from torchrl.envs import CatTensors, Compose, DMControlEnv, DoubleToFloat, StepCounter, TransformedEnv
-
-    domain, name = task.split("-", 1)
-    base = DMControlEnv(domain, name)
-    obs_keys = list(base.observation_spec.keys())
-    env = TransformedEnv(
-        base,
-        Compose(
-            DoubleToFloat(in_keys=obs_keys, in_keys_inv=["action"]),
-            CatTensors(in_keys=obs_keys, out_key="observation", del_keys=True),
-            StepCounter(max_steps=max_steps),
-        ),
-    )
-    env.set_seed(seed)
-    return env
 
 
 __all__ = ["DEFAULT_MAX_STEPS", "SUITES", "TASK_SETS", "TaskEnv", "canonical_task", "episode_seed", "make_env",

@@ -49,6 +49,8 @@ class TaskEnv(EnvBase):
         success_hold: if set, the episode terminates once success has held for this many consecutive
             steps (1 = stop at the first success). ``None`` never terminates on success.
         obs_dim: pad the observation with zeros to this size (for task sets of unequal observation sizes).
+        action_dim: the action's size (default the backend's); a larger one lets a task set of unequal action
+            sizes share one action space: the backend reads the first ``backend.action_dim`` entries.
         seed: seed of the reset-seed generator.
 
     Shape:
@@ -66,6 +68,7 @@ class TaskEnv(EnvBase):
         max_steps: int = 200,
         success_hold: int | None = None,
         obs_dim: int | None = None,
+        action_dim: int | None = None,
         seed: int = 0,
     ):
         super().__init__(batch_size=torch.Size([]))
@@ -76,6 +79,9 @@ class TaskEnv(EnvBase):
         obs_dim = backend.obs_dim if obs_dim is None else obs_dim
         if obs_dim < backend.obs_dim:
             raise ValueError(f"obs_dim={obs_dim} is smaller than task {task!r}'s observation ({backend.obs_dim})")
+        action_dim = backend.action_dim if action_dim is None else action_dim
+        if action_dim < backend.action_dim:
+            raise ValueError(f"action_dim={action_dim} is smaller than task {task!r}'s action ({backend.action_dim})")
         self.backend, self.task, self.task_index, self.num_tasks = backend, task, task_index, num_tasks
         self.max_steps, self.success_hold, self.obs_dim = max_steps, success_hold, obs_dim
         self._task_onehot = torch.zeros(num_tasks)
@@ -94,7 +100,7 @@ class TaskEnv(EnvBase):
         )
         # the reset seed is also state, which reset reads: TransformedEnv and batched envs forward state keys
         self.state_spec = Composite({keys.RESET_SEED: Unbounded((), dtype=torch.int64)})
-        self.action_spec = Bounded(-1.0, 1.0, (backend.action_dim,), dtype=torch.float32)
+        self.action_spec = Bounded(-1.0, 1.0, (action_dim,), dtype=torch.float32)
         self.reward_spec = Unbounded((1,), dtype=torch.float32)
         self.done_spec = Composite(
             {k: Categorical(2, (1,), dtype=torch.bool) for k in ("done", "terminated", "truncated")}
@@ -121,7 +127,7 @@ class TaskEnv(EnvBase):
         if not torch.isfinite(action).all():
             raise ValueError(f"TaskEnv({self.task}): action has NaN/inf entries: {action}")
         action = action.detach().clamp(-1.0, 1.0).cpu().numpy().astype(np.float64)
-        obs, reward, success = self.backend.step(action)
+        obs, reward, success = self.backend.step(action[: self.backend.action_dim])
         self._steps += 1
         self._held = self._held + 1 if success else 0
         terminated = self.success_hold is not None and self._held >= self.success_hold

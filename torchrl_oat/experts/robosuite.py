@@ -239,6 +239,25 @@ def _square(expert: WaypointExpert) -> list[Phase]:
     ]
 
 
+def _stack(expert: WaypointExpert) -> list[Phase]:
+    env = expert.sim_env
+    cube_a = lambda: expert.body_pos(env.cubeA_body_id)  # noqa: E731
+    cube_b = lambda: expert.body_pos(env.cubeB_body_id)  # noqa: E731
+    align = lambda: _nearest_quarter_turn(expert.body_yaw(env.cubeA_body_id), expert.eef_yaw())  # noqa: E731
+    on_b = lambda: cube_b() + [0, 0, 0.05]  # noqa: E731  (A's centre resting on B: half sizes 0.02 + 0.025, 5 mm)
+    carry = _once(lambda: cube_b()[2] + 0.12)
+    return [
+        Phase(lambda: cube_a() + [0, 0, 0.08], OPEN, tol=0.01, yaw=align, yaw_tol=0.05),
+        Phase(lambda: cube_a() + [0, 0, -0.005], OPEN, tol=0.006, yaw=align),
+        Phase(lambda: cube_a() + [0, 0, -0.005], CLOSE, min_steps=12, tol=1.0),
+        Phase(lambda: np.r_[expert.eef_pos()[:2], carry()], CLOSE, tol=0.02),
+        Phase(lambda: np.r_[cube_b()[:2], carry()], CLOSE, tol=0.005, steer=cube_a, max_steps=100),
+        Phase(on_b, CLOSE, tol=0.006, steer=cube_a, speed=0.3, max_steps=60),
+        Phase(on_b, OPEN, min_steps=10, tol=1.0, steer=cube_a),
+        Phase(lambda: cube_b() + [0, 0, 0.2], OPEN, tol=0.0, max_steps=1000),
+    ]
+
+
 def _nearest_quarter_turn(obj_yaw: float, eef_yaw: float) -> float:
     """The yaw closest to ``eef_yaw`` that is aligned with a box of yaw ``obj_yaw`` (4-fold symmetry)."""
     return eef_yaw + _wrap(obj_yaw - eef_yaw, np.pi / 2)
@@ -249,11 +268,11 @@ def _nearest_half_turn(target: float, eef_yaw: float) -> float:
     return eef_yaw + _wrap(target - eef_yaw, np.pi)
 
 
-PLANS = {"lift": _lift, "can": _can, "square": _square}
+PLANS = {"lift": _lift, "can": _can, "square": _square, "stack": _stack}
 
 
 def make_robosuite_expert(env: TaskEnv, noise: float = 0.0, seed: int = 0) -> WaypointExpert:
-    """The waypoint expert for ``env``'s robosuite task (lift, can, square)."""
+    """The waypoint expert for ``env``'s robosuite task (lift, can, square, stack)."""
     if env.task not in PLANS:
         raise ValueError(f"no robosuite expert for task {env.task!r}; experts exist for {', '.join(PLANS)}")
     expert = WaypointExpert(env, plan=lambda: [], noise=noise, seed=seed)
