@@ -57,7 +57,7 @@ class Args:
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     """Seeds: each draws its own demos, split, initialisation, batches and evaluation episodes."""
     suite: str = "metaworld"
-    """metaworld or robosuite."""
+    """metaworld, robosuite or dm_control."""
     tasks: str = "mt4"
     """A task set or a comma-separated list of tasks."""
     demos_per_task: int = 50
