@@ -1,6 +1,7 @@
 """robomimic HDF5 export and import: round trip, foreign files, malformed files refused by name."""
 
 import json
+import re
 
 import h5py
 import numpy as np
@@ -74,6 +75,11 @@ def _ragged(data):
     data["demo_0"].create_dataset("rewards", data=np.zeros(19))
 
 
+def _empty(data):
+    del data["demo_0/actions"]
+    data["demo_0"].create_dataset("actions", data=np.zeros((0, 7)))
+
+
 def _nan(data):
     data["demo_1/obs/object"][3, 2] = np.nan
 
@@ -82,10 +88,11 @@ def _nan(data):
     (_drop_actions, "demo_1: missing key 'actions'"),
     (_ragged, "demo_0: 'rewards' has 19 steps, 'actions' has 20 (ragged lengths)"),
     (_nan, "demo_1/obs: 'object' contains NaN/inf"),
+    (_empty, "demo_0: 'actions' must be a non-empty [T, D], got shape (0, 7)"),
 ])
 def test_malformed_files_are_refused_naming_the_key(tmp_path, corrupt, message):
     path = _foreign_file(tmp_path / "bad.hdf5", corrupt=corrupt)
-    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+    with pytest.raises(ValueError, match=re.escape(message)):
         import_robomimic(path, tmp_path / "d")
     assert not (tmp_path / "d").exists()
 

@@ -108,8 +108,8 @@ def _observation(demo, group: str, obs_keys: Sequence[str], where: str, length: 
 
 def _episode(demo, index: int, task_id: int, num_tasks: int, obs_keys: Sequence[str], where: str) -> TensorDict:
     actions = _read(demo, "actions", where)
-    if actions.ndim != 2:
-        raise ValueError(f"{where}: 'actions' must be [T, D], got shape {actions.shape}")
+    if actions.ndim != 2 or actions.shape[0] == 0:
+        raise ValueError(f"{where}: 'actions' must be a non-empty [T, D], got shape {actions.shape}")
     n = actions.shape[0]
     if "obs" not in demo:
         raise ValueError(f"{where}: missing key 'obs'")
