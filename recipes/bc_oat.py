@@ -7,7 +7,9 @@
 Every stage writes its output atomically into the run directory and is skipped when that output exists;
 ``--resume`` continues a killed training stage from its checkpoint. ``agent.pt`` is the trained agent in one
 file (:func:`torchrl_oat.agent.load_agent`; ``rl_finetune.py --checkpoint`` takes it). ``results.json``,
-``results.md`` and ``success_latency.png`` summarise the run.
+``results.md`` and ``success_latency.png`` summarise the run. ``torchrun --nproc-per-node N recipes/bc_oat.py``
+trains the tokenizer and the policy data-parallel (the batches split over the ranks); rank 0 alone writes
+files and evaluates.
 """
 
 from __future__ import annotations
@@ -23,13 +25,13 @@ import tyro
 from torchrl.envs.utils import ExplorationType
 from torchrl.record.loggers import get_logger
 
-from torchrl_oat import keys, metrics, report
+from torchrl_oat import distributed, keys, metrics, report
 from torchrl_oat.agent import ChunkAgent, TokenAgent
 from torchrl_oat.bc import TRAIN_DEFAULTS, train_policy
 from torchrl_oat.chunk_policy import ChunkPolicy
 from torchrl_oat.config import parse_fields
 from torchrl_oat.demos import generate_demos, load_demos, package_versions
-from torchrl_oat.device import module_device, resolve_device
+from torchrl_oat.device import module_device
 from torchrl_oat.evaluation import evaluate_agent, latency_by_prefix
 from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.tokenizer_training import train_config, train_tokenizer
@@ -71,6 +73,11 @@ class Args:
     """Prefix lengths k to evaluate (prefix-decodable tokenizers; the others are evaluated at their full length)."""
     num_envs: int = 8
     """Envs stepped together during evaluation (ParallelEnv workers)."""
+    collector: str = "local"
+    """Evaluation engine: local (waves of a ParallelEnv), multiproc (TorchRL's multi-process collector) or ray
+    (TorchRL's RayCollector); the same fixed episodes under each."""
+    workers: int = 2
+    """Evaluation processes / Ray actors for --collector multiproc / ray (they share the --num-envs envs)."""
     balance_tasks: bool | None = None
     """Training batches weigh every task the same (default: when the tasks' window counts differ by over 2x,
     e.g. dm_control's scripted set; MetaWorld MT4 stays uniform over windows)."""
@@ -111,9 +118,10 @@ def main(args: Args) -> dict:
     except ValueError as err:
         raise SystemExit(f"--tokenizer-fields: {err}") from None
     try:
-        device = resolve_device(args.device)
+        device = distributed.init(args.device)  # joins torchrun's process group when started by torchrun
     except ValueError as err:
         raise SystemExit(f"--device: {err}") from None
+    main_rank = distributed.is_main()  # the one process that writes files and evaluates
     if args.quick:
         args.demos_per_task, args.eval_episodes, args.num_envs = 2, 1, 4
         args.tokenizer_steps = args.tokenizer_steps or 20  # budgets given on the command line are kept
@@ -127,11 +135,14 @@ def main(args: Args) -> dict:
     demos_dir = Path(args.demos_dir or f"runs/demos/{args.suite}-{tasks_name}-{args.demos_per_task}-seed{args.seed}"
                                        + styled)
     out.mkdir(parents=True, exist_ok=True)
-    logger = get_logger(args.logger, logger_name=str(out / "logs"), experiment_name="bc_oat")
+    logger = get_logger(args.logger, logger_name=str(out / "logs"), experiment_name="bc_oat") if main_rank else None
 
-    # 1. demos (shared between runs)
-    demos = load_demos(demos_dir) if (demos_dir / "meta.json").exists() else generate_demos(
-        args.suite, args.tasks, episodes=args.demos_per_task, out=demos_dir, seed=args.seed, styles=args.demo_styles)
+    # 1. demos (shared between runs; under torchrun rank 0 generates them and the others read them)
+    if main_rank and not (demos_dir / "meta.json").exists():
+        generate_demos(args.suite, args.tasks, episodes=args.demos_per_task, out=demos_dir, seed=args.seed,
+                       styles=args.demo_styles)
+    distributed.barrier()
+    demos = load_demos(demos_dir)
     meta = demos.meta
     if meta.get("styles", 1) != args.demo_styles:
         raise SystemExit(f"{demos_dir} holds demos with {meta.get('styles', 1)} styles, not --demo-styles "
@@ -162,9 +173,10 @@ def main(args: Args) -> dict:
             tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
                                   checkpoint=out / "tokenizer.ckpt", resume=args.resume, logger=logger,
                                   device=device, **model)
-            tok.save(tok_path)
             seconds["tokenizer"] = time.perf_counter() - tick
-            report.write_json(seconds_path, seconds)
+            if main_rank:
+                tok.save(tok_path)
+                report.write_json(seconds_path, seconds)
         val_x = tok.normalizer.normalize(windows.val[keys.ACTION_CHUNK_KEY].to(module_device(tok)))
         mse = metrics.mse_by_prefix(tok, val_x)
         tok_summary = {"kind": tok.kind, "num_tokens": tok.num_tokens, "vocab_size": tok.vocab_size,
@@ -185,9 +197,13 @@ def main(args: Args) -> dict:
         blocks = {"block_size": args.block_size} if args.block_size != 1 else {}
         policy = train_policy(windows, tok, cfg=cfg, checkpoint=out / "policy.ckpt", resume=args.resume,
                               logger=logger, device=device, **small, **blocks)
-        policy.save(policy_path)
         seconds["policy"] = time.perf_counter() - tick
-        report.write_json(seconds_path, seconds)
+        if main_rank:
+            policy.save(policy_path)
+            report.write_json(seconds_path, seconds)
+    if not main_rank:  # training is over: rank 0 alone evaluates and reports
+        distributed.shutdown()
+        return {}
 
     # the trained agent as one file: policy, tokenizer, and what an env needs to serve it
     contract = {"suite": args.suite, "tasks": meta["tasks"], "num_exec": args.num_exec, "meta": asdict(args)}
@@ -205,7 +221,8 @@ def main(args: Args) -> dict:
         else:
             evals[name] = evaluate_agent(
                 agent, prefix=k, episodes_per_task=args.eval_episodes, num_envs=args.num_envs, seed=args.seed,
-                exploration=ExplorationType.DETERMINISTIC if args.greedy else ExplorationType.RANDOM)
+                exploration=ExplorationType.DETERMINISTIC if args.greedy else ExplorationType.RANDOM,
+                collector=args.collector, workers=args.workers)
             report.write_json(path, evals[name])
         logger.log_scalar("eval/success", evals[name]["success"], step=int(k or 0))
         print(f"k={name}: success {evals[name]['success']:.3f} "
@@ -232,12 +249,14 @@ def main(args: Args) -> dict:
         "config": asdict(args),
         "versions": package_versions(),
         "machine": machine,
+        "ranks": distributed.world_size(),
     }
     report.write_json(out / "results.json", results)
     report.write_text(out / "results.md", report.results_table(results))
     report.plot_success_latency(results, out / "success_latency.png")
     print(report.results_table(results))
     print(f"results -> {out / 'results.json'} ({results['wall_s']:.0f} s)")
+    distributed.shutdown()
     return results
 
 

@@ -3,6 +3,7 @@
     python recipes/rl_finetune.py --checkpoint runs/metaworld-mt4-oat-seed0/agent.pt       # GRPO, k = K
     python recipes/rl_finetune.py --checkpoint RUN --algo ppo --num-tokens 2               # PPO acting with OAT2
     python recipes/rl_finetune.py --checkpoint RUN --quick --out /tmp/rl                   # a smoke run
+    python recipes/rl_finetune.py --checkpoint RUN --collector ray --workers 8             # collect on Ray actors
 
 The before / after evaluations use the same fixed episodes (seeds) as ``bc_oat.py``'s. Every stage writes its
 output atomically into ``--out`` and is skipped when it exists; ``--resume`` continues a killed fine-tuning
@@ -52,7 +53,14 @@ class Args:
     group_size: int = RLConfig.group_size
     """G, rollouts per initial state (GRPO)."""
     num_envs: int = RLConfig.num_envs
-    """Envs stepped together (ParallelEnv workers)."""
+    """Envs stepped together (ParallelEnv workers for --collector local; shared by the workers otherwise)."""
+    collector: str = RLConfig.collector
+    """Collection (and evaluation) engine: local (one ParallelEnv), multiproc (TorchRL's multi-process
+    collector) or ray (TorchRL's RayCollector; pip install 'torchrl-oat[ray]')."""
+    workers: int = RLConfig.workers
+    """Collection processes / Ray actors for --collector multiproc / ray."""
+    ray_address: str | None = None
+    """The Ray cluster to join with --collector ray (default: start a local one)."""
     trajs_per_iter: int = RLConfig.trajs_per_iter
     """Complete trajectories per iteration."""
     epochs: int = RLConfig.epochs
@@ -118,7 +126,8 @@ def main(args: Args) -> dict:
             return json.loads(path.read_text())
         current = TokenAgent(tok, policy, suite=agent.suite, tasks=task_set, num_exec=agent.num_exec)
         result = evaluate_agent(current, tasks, prefix=k, episodes_per_task=episodes, num_envs=eval_envs,
-                                seed=eval_seed)
+                                seed=eval_seed, collector=args.collector, workers=args.workers,
+                                ray_address=args.ray_address)
         if name in ("before", "after"):
             report.write_json(path, result)
         return result

@@ -4,7 +4,9 @@
     python recipes/train_tokenizer.py --tokenizer fast --demos runs/demos/mt4 --out runs/tok/fast.pt
 
 Learned tokenizers (oat, oatx, quest, faster) train with the package's fit loop: bf16 autocast, EMA weights,
-a CSV log next to the output, and an atomic checkpoint that ``--resume`` continues from.
+a CSV log next to the output, and an atomic checkpoint that ``--resume`` continues from. Started by
+``torchrun --nproc-per-node N recipes/train_tokenizer.py ...`` the same command trains data-parallel (the
+batch is split over the ranks; rank 0 writes the checkpoint, the log and the tokenizer).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import torch
 import tyro
 from torchrl.record.loggers import CSVLogger
 
+from torchrl_oat import distributed
 from torchrl_oat.config import parse_fields
 from torchrl_oat.demos import load_demos
 from torchrl_oat.tokenizer_training import train_config, train_tokenizer
@@ -44,6 +47,8 @@ class Args:
     """Batches weigh every task the same (default: when the tasks' window counts differ by over 2x)."""
     bf16: bool = True
     """bf16 autocast (faster on this CPU)."""
+    device: str = "cpu"
+    """Where the tokenizer trains: cpu or cuda[:N] (under torchrun, cuda is each rank's local GPU)."""
     resume: bool = False
     """Continue a killed run from its checkpoint."""
     quick: bool = False
@@ -53,6 +58,10 @@ class Args:
 def main(args: Args) -> None:
     if args.tokenizer not in KINDS:
         raise SystemExit(f"--tokenizer must be one of {', '.join(KINDS)}, got {args.tokenizer!r}")
+    try:
+        device = distributed.init(args.device)
+    except ValueError as err:
+        raise SystemExit(f"--device: {err}") from None
     torch.manual_seed(args.seed)
     out = Path(args.out)
     windows = DemoWindows(load_demos(args.demos), horizon=args.horizon, seed=args.seed,
@@ -65,11 +74,15 @@ def main(args: Args) -> None:
         model |= parse_fields(args.fields)
     except ValueError as err:
         raise SystemExit(f"--fields: {err}") from None
-    logger = CSVLogger(exp_name=out.stem, log_dir=str(out.parent / "logs"))
+    logger = CSVLogger(exp_name=out.stem, log_dir=str(out.parent / "logs")) if distributed.is_main() else None
     tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
-                          checkpoint=out.with_name(out.name + ".ckpt"), resume=args.resume, logger=logger, **model)
-    tok.save(out)
-    print(f"{args.tokenizer}: K={tok.num_tokens} V={tok.vocab_size} -> {out}")
+                          checkpoint=out.with_name(out.name + ".ckpt"), resume=args.resume, logger=logger,
+                          device=device, **model)
+    if distributed.is_main():
+        tok.save(out)
+        print(f"{args.tokenizer}: K={tok.num_tokens} V={tok.vocab_size} -> {out}"
+              + (f" ({distributed.world_size()} ranks)" if distributed.active() else ""))
+    distributed.shutdown()
 
 
 if __name__ == "__main__":

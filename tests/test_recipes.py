@@ -163,6 +163,16 @@ def test_rl_finetune_quick(bc_quick_run, tmp_path):
     assert json.loads((tmp_path / "ppo" / "results.json").read_text())["config"]["rl"]["num_tokens"] == 2
 
 
+def test_the_scaling_benchmark_quick(bc_quick_run, tmp_path):
+    run_dir, _ = bc_quick_run
+    printed = run("recipes/benchmark_scaling.py", "--agent", str(run_dir), "--quick", "--parts", "collect", "update",
+                  "--engines", "local", "multiproc", "--out", str(tmp_path / "scaling"))
+    collect = json.loads((tmp_path / "scaling" / "collect.json").read_text())
+    assert [(r["engine"], r["workers"]) for r in collect] == [("local", 4), ("multiproc", 2)]
+    assert all(r["steps_per_s"] > 0 for r in collect) and "| multiproc | 2 |" in printed
+    assert json.loads((tmp_path / "scaling" / "update.json").read_text())["updates"] >= 1
+
+
 @pytest.mark.parametrize(("flags", "message"), [(["--algo", "sac"], "algo must be one of"),
                                                (["--checkpoint", "/nonexistent"], "No such file"),
                                                (["--device", "tpu"], "not a torch device name")])

@@ -30,7 +30,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.objectives import BCLoss
 
-from torchrl_oat import keys
+from torchrl_oat import distributed, keys
 from torchrl_oat.chunk_policy import NORMALIZED_CHUNK_KEY, ChunkPolicy
 from torchrl_oat.device import module_device, resolve_device
 from torchrl_oat.normalize import ActionNormalizer
@@ -103,15 +103,15 @@ def train_policy(
         windows: the demo windows.
         tokenizer: the trained tokenizer whose ids the policy writes (``None``: the continuous baseline).
         cfg: training hyper-parameters (default ``TrainConfig(**TRAIN_DEFAULTS)``).
-        batch_size: windows per step.
+        batch_size: windows per step (over all ranks of a ``torchrun`` run).
         checkpoint, resume, logger: see :func:`torchrl_oat.training.fit`.
         device: where the policy trains (the demo buffers stay on the CPU; batches move there).
         **policy_overrides: :class:`TokenPolicy` arguments (``width``, ``depth``, ``top_k``...).
     """
     policy = build_policy(windows, tokenizer, **policy_overrides).to(resolve_device(device))
     normalizer = getattr(policy, "action_normalizer", None)  # the continuous policy's own statistics
-    buffer = sample_buffer(bc_data(windows, tokenizer, normalizer=normalizer), batch_size=batch_size,
-                           balance=windows.balance_tasks)
+    buffer = sample_buffer(bc_data(windows, tokenizer, normalizer=normalizer),
+                           batch_size=distributed.local_batch(batch_size), balance=windows.balance_tasks)
     val = bc_data(windows, tokenizer, "val", normalizer=normalizer)[:2048] if windows.val.shape[0] else None
     loss = bc_loss(policy)
 

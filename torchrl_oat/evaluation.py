@@ -10,6 +10,11 @@ through a collector, because a collector that returns the first N finished episo
 ones and gives each ``k`` other episodes. An episode succeeds if any executed step succeeded
 (``success_hold=1``: it ends there). FAST sequences that fail to decode are counted (the robot holds still).
 
+With ``collector="multiproc"`` or ``"ray"`` the same fixed episodes run on TorchRL's multi-process or Ray
+collectors (:mod:`torchrl_oat.collectors`): every env resets from its own list of the episodes' seeds
+(:class:`SeedSchedule`), and the collection goes on until each of those episodes has completed once — which
+episodes count does not depend on which finish first.
+
 Examples:
     >>> import torch
     >>> from torchrl_oat.agent import TokenAgent
@@ -34,12 +39,13 @@ from collections.abc import Callable, Sequence
 from functools import partial
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import CatFrames, EnvBase, ParallelEnv, SerialEnv, StepCounter, Transform, UnsqueezeTransform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from torchrl_oat import keys
+from torchrl_oat.collectors import make_collector
 from torchrl_oat.device import OnDevice, module_device, synchronize
 from torchrl_oat.envs import DEFAULT_MAX_STEPS, episode_seed, make_env, resolve_tasks
 
@@ -57,6 +63,38 @@ def make_eval_env(suite: str, task: str, *, tasks: Sequence[str], transform: Cal
     env = env.append_transform(UnsqueezeTransform(-2, in_keys=[keys.OBS], out_keys=[keys.OBS_HISTORY]))
     env = env.append_transform(CatFrames(N=obs_horizon, dim=-2, in_keys=[keys.OBS_HISTORY], padding="same"))
     return env.append_transform(transform())
+
+
+class SeedSchedule(Transform):
+    """Resets an env from ``seeds``, in order (after the last one, from the env's own reset-seed stream): the
+    episodes a collector's auto-resets start are then fixed in advance.
+
+    Examples:
+        >>> from torchrl_oat.envs import make_env
+        >>> env = make_env("metaworld", "coffee-pull").append_transform(SeedSchedule([11, 12]))
+        >>> [int(env.reset()["reset_seed"]) for _ in range(2)]
+        [11, 12]
+    """
+
+    def __init__(self, seeds: Sequence[int]):
+        super().__init__()
+        self.seeds, self.position = [int(s) for s in seeds], 0
+
+    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
+        if self.position < len(self.seeds):
+            tensordict = (TensorDict(batch_size=self.parent.batch_size) if tensordict is None
+                          else tensordict.clone(False))
+            tensordict.set(keys.RESET_SEED, torch.tensor(self.seeds[self.position]))
+            self.position += 1
+        return tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
+
+
+def scheduled_env(factory: Callable[[], EnvBase], seeds: Sequence[int]) -> EnvBase:
+    """``factory()`` resetting from ``seeds`` (:class:`SeedSchedule`); picklable for collector workers."""
+    return factory().append_transform(SeedSchedule(seeds))
 
 
 def on_cpu(agent):
@@ -82,6 +120,9 @@ def evaluate_agent(
     seed: int = 0,
     exploration: ExplorationType = ExplorationType.RANDOM,
     parallel: bool = True,
+    collector: str = "local",
+    workers: int = 2,
+    ray_address: str | None = None,
     progress: bool = True,
 ) -> dict:
     """Success rate of an agent (:class:`~torchrl_oat.agent.TokenAgent` or ``ChunkAgent``) over
@@ -100,11 +141,16 @@ def evaluate_agent(
         max_steps: simulator steps per episode (default: the suite's).
         seed: selects the evaluation episodes.
         exploration: TorchRL exploration type (``RANDOM``: sample, as the paper; ``DETERMINISTIC``: argmax).
-        parallel: ``ParallelEnv`` (one process per env) or ``SerialEnv``.
+        parallel: ``ParallelEnv`` (one process per env) or ``SerialEnv`` (``local``).
+        collector: ``local`` (waves of a ``ParallelEnv``), ``multiproc`` or ``ray`` (the same episodes on
+            TorchRL's multi-process or Ray collectors, :mod:`torchrl_oat.collectors`).
+        workers: collection processes / Ray actors (``multiproc``, ``ray``); they share the envs.
+        ray_address: the Ray cluster to join (``ray``; default: a local one).
         progress: show a tqdm bar.
 
     Returns:
-        ``{"success": float, "success_by_task": {task: float}, "episodes": int, "env_steps": int,
+        ``{"success": float, "success_by_task": {task: float}, "return_by_task": {task: mean episode return},
+        "episodes": int, "env_steps": int,
         "decisions": int, "decode_failures": int, "seconds": float, "mean_tokens": float,
         "tokens_by_task": {task: {k: decisions}}, "tokens_by_decision": {task: [mean k of the i-th decision]}}``
         (token counts for a ``TokenAgent``: ``k``, or what the rule chose).
@@ -119,14 +165,22 @@ def evaluate_agent(
     per_wave = max(1, -(-num_envs // len(task_list)))  # envs per task in a wave
     factories = [partial(agent.make_env, task, prefix=prefix, num_exec=num_exec, max_steps=max_steps)
                  for task in task_list for _ in range(per_wave)]
+    max_decisions = -(-(max_steps or DEFAULT_MAX_STEPS[agent.suite]) // num_exec)
+    if collector != "local":
+        if module_device(policy).type != "cpu":
+            policy = copy.deepcopy(policy).cpu()  # the workers act on the CPU
+        return _evaluate_collected(agent, policy, task_list, factories, per_wave=per_wave,
+                                   episodes_per_task=episodes_per_task, seed=seed, prefix=prefix,
+                                   max_decisions=max_decisions, exploration=exploration, collector=collector,
+                                   workers=workers, ray_address=ray_address, progress=progress)
     env = (ParallelEnv(len(factories), factories, mp_start_method="fork") if parallel
            else SerialEnv(len(factories), factories))
-    max_decisions = -(-(max_steps or DEFAULT_MAX_STEPS[agent.suite]) // num_exec)
     if module_device(policy).type != "cpu":
         policy = OnDevice(policy)  # observations go to the policy's device, its outputs come back
     counts_failures = getattr(agent.tokenizer, "variable_length", False)
     wins = {task: [] for task in task_list}
     used = {task: [] for task in task_list}  # per episode: the ids of each decision [T]
+    returns = {task: [] for task in task_list}
     env_steps = decisions = failures = 0
     start = time.perf_counter()
     bar = tqdm(total=episodes_per_task * len(task_list), desc=f"eval k={prefix or '-'}", disable=not progress,
@@ -146,8 +200,10 @@ def evaluate_agent(
             valid = valid & counted
             success = (roll["next", keys.SUCCESS].reshape(len(seeds), -1) & valid).any(1)
             tokens = tokens_used(roll, agent, prefix).reshape(len(seeds), -1)  # [n, T]
+            total = (roll["next", "reward"].reshape(len(seeds), -1) * valid).sum(1)
             for i, task in enumerate(task_list):
                 wins[task] += success[i * per_wave : i * per_wave + count].tolist()
+                returns[task] += total[i * per_wave : i * per_wave + count].tolist()
                 used[task] += [row[v] for row, v in zip(tokens[i * per_wave : i * per_wave + count],
                                                         valid[i * per_wave : i * per_wave + count], strict=True)]
             decisions += int(valid.sum())
@@ -160,10 +216,66 @@ def evaluate_agent(
         bar.close()
         if not env.is_closed:
             env.close()
+    return _summary(wins, used, returns, env_steps, decisions, failures, time.perf_counter() - start)
+
+
+def _summary(wins: dict, used: dict, returns: dict, env_steps: int, decisions: int, failures: int,
+             seconds: float) -> dict:
     by_task = {task: sum(w) / len(w) for task, w in wins.items()}
     return {"success": sum(by_task.values()) / len(by_task), "success_by_task": by_task,
+            "return_by_task": {task: sum(r) / len(r) for task, r in returns.items()},
             "episodes": sum(len(w) for w in wins.values()), "env_steps": env_steps, "decisions": decisions,
-            "decode_failures": failures, "seconds": time.perf_counter() - start, **token_counts(used)}
+            "decode_failures": failures, "seconds": seconds, **token_counts(used)}
+
+
+def _evaluate_collected(agent, policy, task_list, factories, *, per_wave, episodes_per_task, seed, prefix,
+                        max_decisions, exploration, collector, workers, ray_address, progress) -> dict:
+    """:func:`evaluate_agent` on a multi-process or Ray collector: env ``w`` of a task runs the task's episodes
+    ``w, w + per_wave, ...`` from their seeds; trajectories are kept by reset seed, each episode once."""
+    task_set, start = agent.tasks, time.perf_counter()
+    wanted, lists = {}, []  # reset seed -> (task, episode); each env's seeds
+    for task in task_list:
+        for w in range(per_wave):
+            lists.append([episode_seed(EVAL_SEED + seed, task_set.index(task), j)
+                          for j in range(w, episodes_per_task, per_wave)])
+            wanted |= {s: (task, j) for s, j in zip(lists[-1], range(w, episodes_per_task, per_wave), strict=True)}
+    envs = [partial(scheduled_env, factory, seeds) for factory, seeds in zip(factories, lists, strict=True)]
+    runner = make_collector(envs, policy, trajs_per_batch=len(envs), collector=collector, workers=workers,
+                            exploration=exploration, max_traj_len=max_decisions, ray_address=ray_address)
+    episodes: dict[int, tuple] = {}  # reset seed -> (success, ids per decision, simulator steps, failures)
+    counts_failures = getattr(agent.tokenizer, "variable_length", False)
+    bar = tqdm(total=len(wanted), desc=f"eval k={prefix or '-'} ({collector})", disable=not progress, leave=False)
+    try:
+        with torch.inference_mode():
+            for batch in runner:
+                ends = batch["next", "done"].reshape(-1).nonzero().squeeze(-1).tolist()
+                for first, last in zip([0] + [e + 1 for e in ends[:-1]], ends, strict=True):
+                    reset = int(batch[keys.RESET_SEED][last])
+                    if reset not in wanted or reset in episodes:
+                        continue  # an episode after an env's list, or one seen already
+                    traj = batch[first : last + 1]
+                    failures = 0
+                    if counts_failures:
+                        agent.tokenizer.decode(traj[keys.ACTION_TOKENS_KEY])
+                        failures = int(agent.tokenizer.last_failed.sum())
+                    episodes[reset] = (bool(traj["next", keys.SUCCESS].any()), tokens_used(traj, agent, prefix),
+                                       int(traj["next", "step_count"][-1]), failures,
+                                       float(traj["next", "reward"].sum()))
+                    bar.update(1)
+                if len(episodes) == len(wanted):
+                    break
+    finally:
+        bar.close()
+        runner.shutdown()
+    wins, used, returns = ({task: [] for task in task_list} for _ in range(3))
+    for reset, (task, _) in sorted(wanted.items(), key=lambda item: item[1][1]):  # episode order
+        success, tokens, _, _, total = episodes[reset]
+        wins[task].append(success)
+        used[task].append(tokens)
+        returns[task].append(total)
+    return _summary(wins, used, returns, sum(e[2] for e in episodes.values()),
+                    sum(len(e[1]) for e in episodes.values()), sum(e[3] for e in episodes.values()),
+                    time.perf_counter() - start)
 
 
 def tokens_used(roll: TensorDict, agent, prefix: int | None) -> torch.Tensor:

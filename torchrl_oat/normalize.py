@@ -9,6 +9,10 @@ MIN_RANGE = 1e-4
 """Dimensions whose range over the data is below this are constant: they normalise to 0."""
 
 
+def _rederive(module: ActionNormalizer, _incompatible) -> None:
+    module._derive()
+
+
 class ActionNormalizer(nn.Module):
     """Maps raw actions ``[..., D]`` to ``[-1, 1]`` per dimension and back.
 
@@ -47,7 +51,7 @@ class ActionNormalizer(nn.Module):
         # derived constants: not saved, recomputed from low/high (also after load_state_dict)
         self.register_buffer("_active", torch.empty(0, dtype=torch.bool), persistent=False)
         self._derive()
-        self.register_load_state_dict_post_hook(lambda module, _: module._derive())
+        self.register_load_state_dict_post_hook(_rederive)  # a module-level function: the module pickles
 
     def _derive(self) -> None:
         self._active = (self.high - self.low) >= MIN_RANGE

@@ -3,9 +3,11 @@
 A decision is one executed chunk and its action is the id sequence ``[k]``, whose log-probability is the
 sum over its tokens (``k`` may be a prefix: ``RLConfig.num_tokens``). One iteration:
 
-1. TorchRL's ``Collector`` runs the policy in a ``ParallelEnv`` of evaluation envs
+1. A TorchRL collector (:func:`~torchrl_oat.collectors.make_collector`: one ``ParallelEnv``, TorchRL's
+   multi-process collector, or Ray actors — ``RLConfig.collector``) runs the policy in evaluation envs
    (:func:`~torchrl_oat.evaluation.make_eval_env`: the episode ends at the first success) and yields
-   ``trajs_per_iter`` *complete* trajectories (``trajs_per_batch``, flat ``"cat"`` layout).
+   ``trajs_per_iter`` *complete* trajectories (``trajs_per_batch``, flat ``"cat"`` layout); after each update
+   the workers receive the new weights (``update_policy_weights_``).
 2. Advantages. **GRPO**: envs come in groups of ``group_size`` that share their seed, so the ``n``-th
    episode of every member starts from the same initial state; the group id is that episode's reset seed
    (:data:`GROUP_KEY`). TorchRL's ``MCAdvantage`` holds trajectories until their group is complete and
@@ -49,10 +51,8 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 from torch import nn
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
-from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import ValueEstimators
 from torchrl.objectives.llm import MCAdvantage
 from tqdm.auto import tqdm
@@ -60,9 +60,10 @@ from tqdm.auto import tqdm
 from torchrl_oat import keys
 from torchrl_oat.agent import TokenAgent
 from torchrl_oat.checkpoint import read_payload, write_atomic
+from torchrl_oat.collectors import COLLECTORS, make_collector
 from torchrl_oat.critic import make_critic
 from torchrl_oat.device import module_device
-from torchrl_oat.envs import episode_seed, resolve_tasks
+from torchrl_oat.envs import DEFAULT_MAX_STEPS, episode_seed, resolve_tasks
 from torchrl_oat.evaluation import on_cpu
 from torchrl_oat.objectives import TokenPPOLoss
 from torchrl_oat.policy import PrefixActor
@@ -123,13 +124,22 @@ class RLConfig:
     max_steps: int | None = None
     """Simulator steps per episode (default: the suite's)."""
     parallel: bool = True
-    """``ParallelEnv`` (one process per env) or ``SerialEnv``."""
+    """``local`` collection: ``ParallelEnv`` (one process per env) or ``SerialEnv``."""
+    collector: str = "local"
+    """The collection engine (:mod:`torchrl_oat.collectors`): ``local`` (one ``ParallelEnv``), ``multiproc``
+    (TorchRL's ``MultiSyncCollector``) or ``ray`` (TorchRL's ``RayCollector``); the same episodes under each."""
+    workers: int = 2
+    """Collection processes / Ray actors (``multiproc``, ``ray``), each stepping ``num_envs / workers`` envs."""
+    ray_address: str | None = None
+    """The Ray cluster to join (``ray``; default: a local one)."""
     progress: bool = True
     """Show a tqdm bar."""
 
     def __post_init__(self):
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {', '.join(ALGOS)}, got {self.algo!r}")
+        if self.collector not in COLLECTORS:
+            raise ValueError(f"collector must be one of {', '.join(COLLECTORS)}, got {self.collector!r}")
         if self.reward not in REWARDS:
             raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {self.reward!r}")
         if self.algo == "grpo" and (self.group_size < 2 or self.num_envs % self.group_size):
@@ -141,20 +151,40 @@ class RLConfig:
         if not 0 < self.clip_low < 1 or self.clip_high <= 0:
             raise ValueError(f"clip_low must be in (0, 1) and clip_high > 0, got {self.clip_low}, {self.clip_high}")
 
+    def run_fields(self) -> dict:
+        """The fields a resumed run must share with the one it resumes (how it collects may change)."""
+        return {k: v for k, v in asdict(self).items() if k not in EXECUTION_FIELDS}
+
+
+EXECUTION_FIELDS = ("parallel", "collector", "workers", "ray_address", "progress")
+"""RLConfig fields that change how a run executes, not what it computes."""
+
+
+def rollout_factories(agent: TokenAgent, tasks: Sequence[str], cfg: RLConfig, *, seed: int = 0,
+                      start: int = 0) -> list:
+    """The training envs' constructors (the agent's :meth:`~torchrl_oat.agent.Agent.make_env` with the RL reward
+    and ``cfg.num_tokens`` ids): ``num_envs / G`` groups of ``G`` envs sharing one seed (GRPO; ``G = 1`` for
+    PPO), ``tasks`` (some of the agent's) assigned to groups in turn. ``start`` (the iteration a run (re)starts
+    at) moves the seed streams, so a resumed run does not replay the episodes it has seen."""
+    size = group_size(cfg)
+    agent = on_cpu(agent)  # the envs decode on the CPU
+    return [partial(agent.make_env, tasks[g % len(tasks)], seed=episode_seed(RL_SEED + seed, g, start),
+                    prefix=cfg.num_tokens, num_exec=cfg.num_exec, reward=cfg.reward, max_steps=cfg.max_steps)
+            for g in range(cfg.num_envs // size) for _ in range(size)]
+
 
 def rollout_env(agent: TokenAgent, tasks: Sequence[str], cfg: RLConfig, *, seed: int = 0, start: int = 0) -> EnvBase:
-    """The batched training env (the agent's :meth:`~torchrl_oat.agent.Agent.make_env` with the RL reward and
-    ``cfg.num_tokens`` ids): ``num_envs / G`` groups of ``G`` envs sharing one seed (GRPO; ``G = 1`` for PPO),
-    ``tasks`` (some of the agent's) assigned to groups in turn. ``start`` (the iteration a run (re)starts at)
-    moves the seed streams, so a resumed run does not replay the episodes it has seen."""
-    size = cfg.group_size if cfg.algo == "grpo" else 1
-    agent = on_cpu(agent)  # the envs decode on the CPU
-    factories = [partial(agent.make_env, tasks[g % len(tasks)], seed=episode_seed(RL_SEED + seed, g, start),
-                         prefix=cfg.num_tokens, num_exec=cfg.num_exec, reward=cfg.reward, max_steps=cfg.max_steps)
-                 for g in range(cfg.num_envs // size) for _ in range(size)]
+    """The batched training env of :func:`rollout_factories` (``ParallelEnv``, or ``SerialEnv`` if not
+    ``cfg.parallel``), as the ``local`` collector steps it."""
+    factories = rollout_factories(agent, tasks, cfg, seed=seed, start=start)
     if cfg.parallel:
         return ParallelEnv(len(factories), factories, mp_start_method="fork")
     return SerialEnv(len(factories), factories)
+
+
+def group_size(cfg: RLConfig) -> int:
+    """Envs that share their seeds: ``G`` for GRPO, 1 for PPO."""
+    return cfg.group_size if cfg.algo == "grpo" else 1
 
 
 def trajectory_stats(batch: TensorDictBase) -> dict[str, float]:
@@ -224,7 +254,7 @@ def finetune(
     path = Path(checkpoint) if checkpoint is not None else None
     if resume and path is not None and path.exists():
         state = read_payload(path, CHECKPOINT_FORMAT, "RL checkpoint")
-        if state["config"] != asdict(cfg):
+        if {k: v for k, v in state["config"].items() if k not in EXECUTION_FIELDS} != cfg.run_fields():
             raise ValueError(f"{path} was written with another RL config; remove it or match the config")
         policy.load_state_dict(state["policy"])
         if critic is not None:
@@ -239,20 +269,26 @@ def finetune(
     if cfg.algo == "grpo":
         advantage = MCAdvantage(cfg.group_size, prompt_key=GROUP_KEY, trajectory_return="sum",
                                 keep_return_bounds=(0.0, 1.0) if cfg.reward == "success" else None)
-    env = rollout_env(agent, task_list, cfg, seed=seed, start=record["iteration"])
-    collector = Collector(env, policy.with_prefix(k), frames_per_batch=cfg.num_envs, total_frames=-1,
-                          trajs_per_batch=cfg.trajs_per_iter, traj_format="cat",
-                          exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False,
-                          policy_device=device, env_device="cpu", storing_device="cpu")
+    actor = policy.with_prefix(k)
+    # workers of the other engines act with CPU copies, which update_policy_weights_ refreshes after each update
+    acting = actor if cfg.collector == "local" or device.type == "cpu" else copy.deepcopy(actor).cpu()
+    max_decisions = -(-(cfg.max_steps or DEFAULT_MAX_STEPS[agent.suite]) // (cfg.num_exec or agent.num_exec))
+    collector = make_collector(rollout_factories(agent, task_list, cfg, seed=seed, start=record["iteration"]),
+                               acting, trajs_per_batch=cfg.trajs_per_iter, collector=cfg.collector,
+                               workers=cfg.workers, group=group_size(cfg), device=device, parallel=cfg.parallel,
+                               max_traj_len=max_decisions, ray_address=cfg.ray_address)
     bar = tqdm(total=cfg.iterations, initial=record["iteration"], desc=f"rl {cfg.algo} k={k}",
                disable=not cfg.progress)
     tick = time.perf_counter()
     try:
-        for batch in collector:
+        for batch in collected(collector, cfg, record):
             stats = trajectory_stats(batch)
             batch = batch.to(device)
             data = _advantages(batch, advantage, loss)
             figures = ppo_update(loss, optimizer, data, cfg) if data is not None else {}
+            if acting is not actor:
+                acting.load_state_dict(actor.state_dict())
+            collector.update_policy_weights_()  # the workers act with the updated weights from here on
             record["iteration"] += 1
             record["env_steps"] += stats["env_steps"]
             record["episodes"] += stats["episodes"]
@@ -285,6 +321,22 @@ def finetune(
         bar.close()
         collector.shutdown()
     return record
+
+
+def collected(collector, cfg: RLConfig, record: dict):
+    """The collector's batches; a failure of the collection (a worker process or Ray actor that died) stops the
+    run with an error that says which engine failed and where the checkpoint stands."""
+    iterator = iter(collector)
+    while True:
+        try:
+            batch = next(iterator)
+        except StopIteration:
+            return
+        except Exception as err:
+            raise RuntimeError(f"the {cfg.collector} collection failed during iteration {record['iteration'] + 1} "
+                               f"({type(err).__name__}: {err}); the checkpoint holds the {record['iteration']} "
+                               f"completed iterations: resume the run to continue from there") from err
+        yield batch
 
 
 def _advantages(batch: TensorDictBase, advantage: MCAdvantage | None, loss: TokenPPOLoss) -> TensorDictBase | None:

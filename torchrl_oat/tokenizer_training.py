@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from torchrl_oat import keys
+from torchrl_oat import distributed, keys
 from torchrl_oat.device import resolve_device
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import ChunkTokenizer
@@ -64,7 +64,7 @@ def train_tokenizer(
         kind: one of ``KINDS``.
         windows: the demo windows (``windows.horizon`` is the chunk length ``H``).
         cfg: training hyper-parameters (default :func:`train_config`).
-        batch_size: chunks per training step.
+        batch_size: chunks per training step (over all ranks of a ``torchrun`` run).
         checkpoint, resume, logger, evaluate, eval_every: see :func:`torchrl_oat.training.fit`.
         device: where a learned tokenizer trains (and is returned); Bin and FAST stay on the CPU.
         **model_overrides: tokenizer constructor arguments (``width``, ``num_tokens``...); FASTER's
@@ -77,7 +77,7 @@ def train_tokenizer(
     if not tok.learned:  # Bin and FAST are CPU codecs (scipy, HF tokenizers)
         return tok.eval()
     tok.to(resolve_device(device))
-    buffer = windows.buffer("train", batch_size=batch_size)
+    buffer = windows.buffer("train", batch_size=distributed.local_batch(batch_size))  # this rank's share
 
     def batches():
         return normalizer.normalize(buffer.sample()[keys.ACTION_CHUNK_KEY])

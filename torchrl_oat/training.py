@@ -1,11 +1,17 @@
 """The one generic fit loop: AdamW, warm-up + cosine schedule, grad clipping, EMA weights, bf16 autocast,
-tqdm progress, a TorchRL logger, periodic atomic checkpoints and resume.
+tqdm progress, a TorchRL logger, periodic atomic checkpoints and resume, and data-parallel training.
 
 A model trains if it has ``loss(batch) -> (loss, info)`` or is a TorchRL ``LossModule`` (the sum of its
 ``loss_*`` outputs is minimised); a model with ``set_progress(fraction)`` is told ``step / steps`` before each
 step (a curriculum); ``batches`` is any callable returning the next
 batch (e.g. a replay buffer's ``sample``). The EMA copy (``torch.optim.swa_utils.AveragedModel`` with the
 reference's power schedule) is what evaluation should use; :func:`fit` returns it.
+
+Started by ``torchrun`` (after :func:`torchrl_oat.distributed.init`), :func:`fit` trains data-parallel with
+``DistributedDataParallel``: each rank samples its own batches from its own seed stream (``batches`` should
+return the rank's share of the global batch, :func:`~torchrl_oat.distributed.local_batch`), gradients are
+averaged, and rank 0 alone logs and writes the checkpoint, which holds every rank's RNG state so that a resumed
+run (of the same world size) continues each rank's stream.
 
 Examples:
     >>> import torch
@@ -36,10 +42,12 @@ from typing import Any
 
 import torch
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel
 from torch.optim.swa_utils import AveragedModel
 from torchrl.objectives import LossModule
 from tqdm.auto import tqdm
 
+from torchrl_oat import distributed
 from torchrl_oat.checkpoint import write_atomic
 from torchrl_oat.device import autocast, module_device
 
@@ -137,32 +145,48 @@ def fit(
         raise ValueError(f"steps must be >= 1, got {cfg.steps}")
     model.train()
     device = module_device(model)  # the model trains where it lives; batches are moved there
+    objective = Objective(model)
+    if distributed.active():  # rank 0's initial weights are broadcast; gradients are averaged over ranks
+        distributed.seed_ranks()
+        objective = DistributedDataParallel(objective, device_ids=[device] if device.type == "cuda" else None,
+                                            find_unused_parameters=True)
     optimizer, schedule = make_optimizer(model, cfg)
     # parameters only: the buffers (normaliser statistics, masks) are constants copied with the model
     ema = AveragedModel(model, multi_avg_fn=ema_multi_avg_fn(cfg.ema_power, cfg.ema_max))
     step, elapsed = 0, 0.0
+    main = distributed.is_main()
     path = Path(checkpoint) if checkpoint is not None else None
     if resume and path is not None and path.exists():
         state = torch.load(path, map_location="cpu", weights_only=True)
         if state["config"] != asdict(cfg):
             raise ValueError(f"{path} was written with another training config; remove it or match the config")
+        if state.get("world_size", 1) != distributed.world_size():
+            raise ValueError(f"{path} was written by a run of {state.get('world_size', 1)} rank(s); resume it "
+                             f"with as many (this run has {distributed.world_size()})")
         model.load_state_dict(state["model"])
         ema.load_state_dict(state["ema"])
         optimizer.load_state_dict(state["optimizer"])
         schedule.load_state_dict(state["schedule"])
-        torch.set_rng_state(state["rng"])
+        rng = state["rng"]
+        torch.set_rng_state(rng if isinstance(rng, torch.Tensor) else rng[distributed.rank()])
         step, elapsed = state["step"], state["elapsed"]
 
     def save() -> None:
-        if path is not None:
+        if path is None:
+            return
+        rng = distributed.gather(torch.get_rng_state())  # every rank's stream (a collective: all ranks call it)
+        if main:
             path.parent.mkdir(parents=True, exist_ok=True)
             write_atomic({"model": model.state_dict(), "ema": ema.state_dict(), "optimizer": optimizer.state_dict(),
-                          "schedule": schedule.state_dict(), "rng": torch.get_rng_state(), "step": step,
-                          "elapsed": elapsed, "config": asdict(cfg)}, path)
+                          "schedule": schedule.state_dict(), "rng": rng, "world_size": distributed.world_size(),
+                          "step": step, "elapsed": elapsed, "config": asdict(cfg)}, path)
 
-    bar = tqdm(total=cfg.steps, initial=step, desc=log_prefix, disable=not cfg.progress)
+    def out_of_time() -> bool:  # one decision for all ranks, whose clocks differ
+        return cfg.max_seconds is not None and distributed.any_rank(elapsed >= cfg.max_seconds)
+
+    bar = tqdm(total=cfg.steps, initial=step, desc=log_prefix, disable=not (cfg.progress and main))
     window_start, window_steps = time.perf_counter(), 0
-    while step < cfg.steps and (cfg.max_seconds is None or elapsed < cfg.max_seconds):
+    while step < cfg.steps and not out_of_time():
         tick = time.perf_counter()
         batch = batches()
         if device.type != "cpu":
@@ -170,9 +194,10 @@ def fit(
         if hasattr(model, "set_progress"):  # a curriculum (OAT's nested-dropout warm-up) follows the run
             model.set_progress(step / cfg.steps)
         with autocast(device, enabled=cfg.bf16):
-            loss, info = _objective(model, batch)
-        if not math.isfinite(loss.item()):
-            raise FloatingPointError(f"{log_prefix}: loss became {loss.item()} at step {step}")
+            loss, info = objective(batch)
+        if distributed.any_rank(not math.isfinite(loss.item())):  # every rank stops, not only the one that saw it
+            raise FloatingPointError(f"{log_prefix}: loss became {loss.item()} at step {step}"
+                                     + (f" (rank {distributed.rank()})" if distributed.active() else ""))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -186,22 +211,36 @@ def fit(
         bar.update(1)
         if step % cfg.log_every == 0 or step == cfg.steps:
             rate = window_steps / (time.perf_counter() - window_start)
+            info = distributed.mean_over_ranks(info)
             bar.set_postfix({k: f"{v:.4g}" for k, v in info.items()})
-            if logger is not None:
+            if logger is not None and main:
                 for k, v in {**info, "grad_norm": float(grad_norm), "lr": schedule.get_last_lr()[0],
                              "steps_per_s": rate}.items():
                     logger.log_scalar(f"{log_prefix}/{k}", v, step=step)
             window_start, window_steps = time.perf_counter(), 0
-        if evaluate is not None and eval_every and step % eval_every == 0 and step < cfg.steps:
+        if evaluate is not None and main and eval_every and step % eval_every == 0 and step < cfg.steps:
             _log_eval(evaluate, ema, logger, log_prefix, step, elapsed)
         if path is not None and step % cfg.checkpoint_every == 0:
             save()
     bar.close()
-    save()
-    if evaluate is not None:
+    if step % cfg.checkpoint_every:  # (a multiple was just written)
+        save()
+    if evaluate is not None and main:
         _log_eval(evaluate, ema, logger, log_prefix, step, elapsed)
     model.eval()
     return ema.eval()
+
+
+class Objective(nn.Module):
+    """``model``'s training loss as a module call, so that ``DistributedDataParallel`` (which hooks
+    ``forward``) can wrap it: ``Objective(model)(batch) -> (loss, figures)``."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: Any) -> tuple[torch.Tensor, dict[str, float]]:
+        return _objective(self.model, batch)
 
 
 def _objective(model: nn.Module, batch: Any) -> tuple[torch.Tensor, dict[str, float]]:

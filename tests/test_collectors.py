@@ -1,0 +1,144 @@
+"""Collection on TorchRL's engines: ``multiproc`` and ``ray`` step the same envs as ``local`` — complete
+trajectories, GRPO groups sharing reset seeds, fresh weights after ``update_policy_weights_``, and evaluations
+whose episodes equal the local ones."""
+
+import copy
+import importlib.util
+import os
+import signal
+from functools import partial
+
+import pytest
+import torch
+from torchrl.envs.utils import ExplorationType
+
+from torchrl_oat import keys
+from torchrl_oat.agent import TokenAgent
+from torchrl_oat.collectors import make_collector
+from torchrl_oat.evaluation import evaluate_agent
+from torchrl_oat.normalize import ActionNormalizer
+from torchrl_oat.objectives import TOKEN_LOG_PROB_KEY
+from torchrl_oat.policy import TokenPolicy
+from torchrl_oat.rl import GROUP_KEY, RLConfig, collected, finetune, trajectory_stats
+from torchrl_oat.tokenizers import BinTokenizer
+
+TASKS = ["coffee-pull", "box-close"]
+ENGINES = ["multiproc", pytest.param("ray", marks=pytest.mark.skipif(importlib.util.find_spec("ray") is None,
+                                                                     reason="ray is not installed"))]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def ray_runtime():
+    """One local Ray for the module's tests (its start-up is the slow part); collectors find it running."""
+    if importlib.util.find_spec("ray") is None:
+        yield
+        return
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False)
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def agent():
+    torch.manual_seed(0)
+    tok = BinTokenizer(ActionNormalizer(-torch.ones(4), torch.ones(4)), horizon=8, num_bins=16)
+    policy = TokenPolicy(obs_dim=39, num_tasks=2, vocab_size=tok.vocab_size, num_tokens=tok.num_tokens, width=16,
+                         depth=1).eval()
+    return TokenAgent(tok, policy, suite="metaworld", tasks=TASKS, num_exec=8)
+
+
+def factories(agent, groups=2, size=2):
+    return [partial(agent.make_env, TASKS[g % 2], seed=100 + g, max_steps=24, reward="sum")
+            for g in range(groups) for _ in range(size)]
+
+
+def first_batches(collector, n):
+    try:
+        return [batch for batch, _ in zip(collector, range(n), strict=False)]
+    finally:
+        collector.shutdown()
+
+
+def episode_seeds(batch):
+    return sorted(batch[GROUP_KEY][batch["next", "done"].reshape(-1)].tolist())
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_workers_collect_the_local_episodes_in_whole_groups(agent, engine):
+    actor = agent.actor()
+    local = first_batches(make_collector(factories(agent), actor, trajs_per_batch=4, parallel=False), 2)
+    batches = first_batches(make_collector(factories(agent), actor, trajs_per_batch=4, collector=engine, workers=2,
+                                           group=2, max_traj_len=3), 2)
+    for mine, theirs in zip(batches, local, strict=True):
+        stats = trajectory_stats(mine)
+        assert stats["episodes"] == 4 and mine["next", "done"].reshape(-1)[-1]  # complete trajectories
+        assert stats["env_steps"] == 4 * 24  # nothing succeeds: whole episodes
+        seeds = episode_seeds(mine)
+        assert seeds[0] == seeds[1] and seeds[2] == seeds[3] and seeds[1] != seeds[2]  # groups of two
+        assert seeds == episode_seeds(theirs)  # the same initial states as the local collector's
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_the_workers_act_with_the_weights_of_the_last_update(agent, engine):
+    policy = copy.deepcopy(agent.policy)
+    actor = policy.with_prefix(None)
+    collector = make_collector(factories(agent), actor, trajs_per_batch=4, collector=engine, workers=2, group=2,
+                               max_traj_len=3)
+    try:
+        iterator = iter(collector)
+        next(iterator)
+        with torch.no_grad():
+            for p in policy.parameters():
+                p.add_(torch.randn_like(p) * 0.5)
+        collector.update_policy_weights_()
+        batch = next(iterator)
+    finally:
+        collector.shutdown()
+    with torch.no_grad():
+        recomputed = policy.get_dist(batch).log_prob(batch[keys.ACTION_TOKENS_KEY])
+        before = agent.policy.get_dist(batch).log_prob(batch[keys.ACTION_TOKENS_KEY])
+    torch.testing.assert_close(recomputed, batch[TOKEN_LOG_PROB_KEY], atol=2e-5, rtol=0)
+    assert not torch.allclose(before, batch[TOKEN_LOG_PROB_KEY], atol=1e-3)  # the update did change them
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_an_evaluation_on_workers_runs_the_local_episodes(agent, engine):
+    run = partial(evaluate_agent, agent, episodes_per_task=3, num_envs=4, max_steps=24, progress=False,
+                  exploration=ExplorationType.DETERMINISTIC)
+    local, theirs = run(parallel=False), run(collector=engine, workers=2)
+    assert theirs["episodes"] == local["episodes"] == 6
+    for name in ("success_by_task", "return_by_task", "env_steps", "decisions", "tokens_by_decision"):
+        assert theirs[name] == local[name], name
+
+
+def test_finetune_on_a_multiprocess_collector(agent):
+    policy = copy.deepcopy(agent.policy)
+    tuned = TokenAgent(agent.tokenizer, policy, suite="metaworld", tasks=TASKS, num_exec=8)
+    cfg = RLConfig(group_size=2, num_envs=4, trajs_per_iter=4, iterations=2, max_steps=24, reward="sum",
+                   collector="multiproc", workers=2, progress=False)
+    record = finetune(tuned, cfg)
+    assert record["iteration"] == 2 and record["env_steps"] == 8 * 24 and record["history"][-1]["updates"] >= 1
+
+
+def test_engines_and_worker_counts_are_checked(agent):
+    with pytest.raises(ValueError, match="collector must be one of"):
+        RLConfig(collector="slurm")
+    with pytest.raises(ValueError, match="do not split into 3 workers"):
+        make_collector(factories(agent), agent.actor(), trajs_per_batch=3, collector="multiproc", workers=3, group=2)
+
+
+def test_a_killed_worker_stops_the_collection_with_an_error_that_names_it(agent):
+    collector = make_collector(factories(agent), agent.actor(), trajs_per_batch=4, collector="multiproc", workers=2,
+                               group=2)
+    record = {"iteration": 3}
+    batches = collected(collector, RLConfig(collector="multiproc"), record)
+    try:
+        next(batches)
+        os.kill(collector.procs[1].pid, signal.SIGKILL)
+        with pytest.raises(RuntimeError, match=r"multiproc collection failed during iteration 4 .*worker 1 \(exit "
+                                               r"code -9\).*holds the 3 completed iterations"):
+            next(batches)
+    finally:
+        collector.shutdown()
