@@ -65,49 +65,52 @@ def episode_seeds(batch):
     return sorted(batch[GROUP_KEY][batch["next", "done"].reshape(-1)].tolist())
 
 
+@pytest.fixture(scope="module")
+def local_batches(agent):
+    return first_batches(make_collector(factories(agent), agent.actor(), trajs_per_batch=4, parallel=False), 2)
+
+
+@pytest.fixture(scope="module")
+def local_evaluation(agent):
+    return evaluate_agent(agent, episodes_per_task=3, num_envs=4, max_steps=24, progress=False, parallel=False,
+                          exploration=ExplorationType.DETERMINISTIC)
+
+
 @pytest.mark.parametrize("engine", ENGINES)
-def test_workers_collect_the_local_episodes_in_whole_groups(agent, engine):
-    actor = agent.actor()
-    local = first_batches(make_collector(factories(agent), actor, trajs_per_batch=4, parallel=False), 2)
-    batches = first_batches(make_collector(factories(agent), actor, trajs_per_batch=4, collector=engine, workers=2,
-                                           group=2, max_traj_len=3), 2)
-    for mine, theirs in zip(batches, local, strict=True):
+def test_workers_collect_the_local_episodes_in_groups_with_the_last_update(agent, local_batches, engine):
+    policy = copy.deepcopy(agent.policy)
+    collector = make_collector(factories(agent), policy.with_prefix(None), trajs_per_batch=4, collector=engine,
+                               workers=2, group=2, max_traj_len=3)
+    try:
+        iterator = iter(collector)
+        first = next(iterator)
+        with torch.no_grad():  # an "update"
+            for p in policy.parameters():
+                p.add_(torch.randn_like(p) * 0.5)
+        collector.update_policy_weights_()
+        second = next(iterator)
+    finally:
+        collector.shutdown()
+    for mine, theirs in zip([first, second], local_batches, strict=True):
         stats = trajectory_stats(mine)
         assert stats["episodes"] == 4 and mine["next", "done"].reshape(-1)[-1]  # complete trajectories
         assert stats["env_steps"] == 4 * 24  # nothing succeeds: whole episodes
         seeds = episode_seeds(mine)
         assert seeds[0] == seeds[1] and seeds[2] == seeds[3] and seeds[1] != seeds[2]  # groups of two
         assert seeds == episode_seeds(theirs)  # the same initial states as the local collector's
-
-
-@pytest.mark.parametrize("engine", ENGINES)
-def test_the_workers_act_with_the_weights_of_the_last_update(agent, engine):
-    policy = copy.deepcopy(agent.policy)
-    actor = policy.with_prefix(None)
-    collector = make_collector(factories(agent), actor, trajs_per_batch=4, collector=engine, workers=2, group=2,
-                               max_traj_len=3)
-    try:
-        iterator = iter(collector)
-        next(iterator)
-        with torch.no_grad():
-            for p in policy.parameters():
-                p.add_(torch.randn_like(p) * 0.5)
-        collector.update_policy_weights_()
-        batch = next(iterator)
-    finally:
-        collector.shutdown()
+    # the workers acted with the updated weights: their recorded log-probs are the updated policy's
     with torch.no_grad():
-        recomputed = policy.get_dist(batch).log_prob(batch[keys.ACTION_TOKENS_KEY])
-        before = agent.policy.get_dist(batch).log_prob(batch[keys.ACTION_TOKENS_KEY])
-    torch.testing.assert_close(recomputed, batch[TOKEN_LOG_PROB_KEY], atol=2e-5, rtol=0)
-    assert not torch.allclose(before, batch[TOKEN_LOG_PROB_KEY], atol=1e-3)  # the update did change them
+        recomputed = policy.get_dist(second).log_prob(second[keys.ACTION_TOKENS_KEY])
+        before = agent.policy.get_dist(second).log_prob(second[keys.ACTION_TOKENS_KEY])
+    torch.testing.assert_close(recomputed, second[TOKEN_LOG_PROB_KEY], atol=2e-5, rtol=0)
+    assert not torch.allclose(before, second[TOKEN_LOG_PROB_KEY], atol=1e-3)  # the update did change them
 
 
 @pytest.mark.parametrize("engine", ENGINES)
-def test_an_evaluation_on_workers_runs_the_local_episodes(agent, engine):
-    run = partial(evaluate_agent, agent, episodes_per_task=3, num_envs=4, max_steps=24, progress=False,
-                  exploration=ExplorationType.DETERMINISTIC)
-    local, theirs = run(parallel=False), run(collector=engine, workers=2)
+def test_an_evaluation_on_workers_runs_the_local_episodes(agent, local_evaluation, engine):
+    local = local_evaluation
+    theirs = evaluate_agent(agent, episodes_per_task=3, num_envs=4, max_steps=24, progress=False, collector=engine,
+                            workers=2, exploration=ExplorationType.DETERMINISTIC)
     assert theirs["episodes"] == local["episodes"] == 6
     for name in ("success_by_task", "return_by_task", "env_steps", "decisions", "tokens_by_decision"):
         assert theirs[name] == local[name], name

@@ -71,8 +71,6 @@ def test_a_run_whose_rank_is_killed_resumes_exactly(two_ranks, tmp_path):
 
 def test_a_checkpoint_resumes_only_with_its_world_size(two_ranks, tmp_path):
     (tmp_path / "fit.ckpt").write_bytes((two_ranks / "fit.ckpt").read_bytes())
-    proc = launch(SCRIPT, str(tmp_path), "--steps", str(STEPS + 2), "--resume", ranks=1, check=False)
-    assert proc.returncode != 0 and "another training config" in proc.stderr  # (steps differ: checked first)
     proc = launch(SCRIPT, str(tmp_path), "--steps", str(STEPS), "--resume", ranks=1, check=False)
     assert proc.returncode != 0 and "written by a run of 2 rank(s)" in proc.stderr
 

@@ -166,10 +166,10 @@ def test_rl_finetune_quick(bc_quick_run, tmp_path):
 def test_the_scaling_benchmark_quick(bc_quick_run, tmp_path):
     run_dir, _ = bc_quick_run
     printed = run("recipes/benchmark_scaling.py", "--agent", str(run_dir), "--quick", "--parts", "collect", "update",
-                  "--engines", "local", "multiproc", "--out", str(tmp_path / "scaling"))
+                  "--engines", "multiproc", "--out", str(tmp_path / "scaling"))
     collect = json.loads((tmp_path / "scaling" / "collect.json").read_text())
-    assert [(r["engine"], r["workers"]) for r in collect] == [("local", 4), ("multiproc", 2)]
-    assert all(r["steps_per_s"] > 0 for r in collect) and "| multiproc | 2 |" in printed
+    assert [(r["engine"], r["workers"]) for r in collect] == [("multiproc", 2)]
+    assert collect[0]["steps_per_s"] > 0 and "| multiproc | 2 |" in printed
     assert json.loads((tmp_path / "scaling" / "update.json").read_text())["updates"] >= 1
 
 

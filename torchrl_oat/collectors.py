@@ -162,8 +162,8 @@ def make_collector(
                   "pad_to": trajs_per_batch // workers * max_traj_len}
     if not ray.is_initialized():  # this process owns the runtime: TorchRL's collectors then never shut it down
         ray.init(address=ray_address)  # (None: a local Ray on this machine)
-    # one CPU per actor, as TorchRL asks, where the cluster has them; on a small machine a share of its CPUs that
-    # leaves room for TorchRL's weight-sync actor (else the actors wait for CPUs forever); no memory reservation
+    # one CPU per actor, as TorchRL asks, where the cluster has them; on a small machine a share of its CPUs, with
+    # room left for TorchRL's weight-sync machinery (2 one-CPU actors on 2 CPUs never finished construction)
     cpus = min(1.0, float(ray.cluster_resources().get("CPU", 1)) / (workers + 1))
     ray_collector = RayCollector(envs, policy, collector_class=PaddedCollector, collector_kwargs=per_worker,
                                  num_collectors=workers, sync=True, frames_per_batch=len(factories),
