@@ -143,6 +143,15 @@ def test_finetune_grpo_runs_checkpoints_and_resumes(tok, tmp_path):
     assert record["history"][-1]["updates"] >= 1 and record["env_steps"] == 8 * 24
 
 
+def test_a_run_resumes_on_another_collection_engine(tok, tmp_path):
+    policy = small_policy(tok)
+    ckpt = tmp_path / "rl.ckpt"
+    first = finetune(agent_of(policy, tok), tiny_cfg(iterations=1, reward="sum"), checkpoint=ckpt)
+    moved = tiny_cfg(iterations=1, reward="sum", collector="multiproc", workers=2, progress=True)
+    again = finetune(agent_of(policy, tok), moved, checkpoint=ckpt, resume=True)  # how it collects may change
+    assert again["iteration"] == 1 and again["history"] == first["history"]
+
+
 def test_finetune_ppo_on_a_prefix_with_evaluations():
     torch.manual_seed(0)
     oat = OATTokenizer(ActionNormalizer(-torch.ones(4), torch.ones(4)), 8, num_tokens=4, width=32, heads=2,

@@ -151,13 +151,15 @@ class RLConfig:
         if not 0 < self.clip_low < 1 or self.clip_high <= 0:
             raise ValueError(f"clip_low must be in (0, 1) and clip_high > 0, got {self.clip_low}, {self.clip_high}")
 
-    def run_fields(self) -> dict:
-        """The fields a resumed run must share with the one it resumes (how it collects may change)."""
-        return {k: v for k, v in asdict(self).items() if k not in EXECUTION_FIELDS}
-
 
 EXECUTION_FIELDS = ("parallel", "collector", "workers", "ray_address", "progress")
 """RLConfig fields that change how a run executes, not what it computes."""
+
+
+def run_fields(config: dict) -> dict:
+    """The fields of an ``asdict(RLConfig)`` that a resumed run must share with the one it resumes (how it
+    collects may change)."""
+    return {k: v for k, v in config.items() if k not in EXECUTION_FIELDS}
 
 
 def rollout_factories(agent: TokenAgent, tasks: Sequence[str], cfg: RLConfig, *, seed: int = 0,
@@ -254,7 +256,7 @@ def finetune(
     path = Path(checkpoint) if checkpoint is not None else None
     if resume and path is not None and path.exists():
         state = read_payload(path, CHECKPOINT_FORMAT, "RL checkpoint")
-        if {k: v for k, v in state["config"].items() if k not in EXECUTION_FIELDS} != cfg.run_fields():
+        if run_fields(state["config"]) != run_fields(asdict(cfg)):
             raise ValueError(f"{path} was written with another RL config; remove it or match the config")
         policy.load_state_dict(state["policy"])
         if critic is not None:
