@@ -31,7 +31,8 @@ from torchrl_oat.bc import TRAIN_DEFAULTS, train_policy
 from torchrl_oat.chunk_policy import ChunkPolicy
 from torchrl_oat.config import parse_fields
 from torchrl_oat.demos import generate_demos, load_demos, package_versions
-from torchrl_oat.device import module_device
+from torchrl_oat.device import module_device, use_bf16
+from torchrl_oat.envs import QUICK_MAX_STEPS
 from torchrl_oat.evaluation import evaluate_agent, latency_by_prefix
 from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.tokenizer_training import train_config, train_tokenizer
@@ -73,6 +74,8 @@ class Args:
     """Prefix lengths k to evaluate (prefix-decodable tokenizers; the others are evaluated at their full length)."""
     num_envs: int = 8
     """Envs stepped together during evaluation (ParallelEnv workers)."""
+    max_steps: int | None = None
+    """Simulator steps per evaluation episode (default: the suite's cap; --quick: 48)."""
     collector: str = "local"
     """Evaluation engine: local (waves of a ParallelEnv), multiproc (TorchRL's multi-process collector) or ray
     (TorchRL's RayCollector); the same fixed episodes under each."""
@@ -89,8 +92,8 @@ class Args:
     """Seeds the demos, training and the evaluation episodes."""
     device: str = "cpu"
     """Where the tokenizer and the policy train and decide: cpu or cuda[:N] (the simulators step on the CPU)."""
-    bf16: bool = True
-    """bf16 autocast for training (faster on this CPU)."""
+    bf16: bool | None = None
+    """bf16 autocast for training (default: where the CPU or GPU computes bf16 natively, fp32 elsewhere)."""
     logger: str = "csv"
     """TorchRL logger: csv, tensorboard or wandb (the latter two if installed)."""
     out: str | None = None
@@ -100,7 +103,7 @@ class Args:
     resume: bool = False
     """Continue a killed training stage from its checkpoint (else an existing checkpoint is overwritten)."""
     quick: bool = False
-    """A ~2-minute smoke run (tiny demos, models, budgets, 1 episode per task); its numbers are not meaningful."""
+    """A smoke run (tiny demos, models, budgets, 1 short episode per task in-process); numbers not meaningful."""
 
 
 def main(args: Args) -> dict:
@@ -124,6 +127,7 @@ def main(args: Args) -> dict:
     main_rank = distributed.is_main()  # the one process that writes files and evaluates
     if args.quick:
         args.demos_per_task, args.eval_episodes, args.num_envs = 2, 1, 4
+        args.max_steps = args.max_steps or QUICK_MAX_STEPS
         args.tokenizer_steps = args.tokenizer_steps or 20  # budgets given on the command line are kept
         args.policy_steps = 20 if args.policy_steps == TRAIN_DEFAULTS["steps"] else args.policy_steps
     tasks_name = args.tasks.replace(",", "+")
@@ -221,8 +225,9 @@ def main(args: Args) -> dict:
         else:
             evals[name] = evaluate_agent(
                 agent, prefix=k, episodes_per_task=args.eval_episodes, num_envs=args.num_envs, seed=args.seed,
+                max_steps=args.max_steps,
                 exploration=ExplorationType.DETERMINISTIC if args.greedy else ExplorationType.RANDOM,
-                collector=args.collector, workers=args.workers)
+                collector=args.collector, workers=args.workers, parallel=not args.quick)  # quick: no env processes
             report.write_json(path, evals[name])
         logger.log_scalar("eval/success", evals[name]["success"], step=int(k or 0))
         print(f"k={name}: success {evals[name]['success']:.3f} "
@@ -249,6 +254,7 @@ def main(args: Args) -> dict:
         "config": asdict(args),
         "versions": package_versions(),
         "machine": machine,
+        "bf16": use_bf16(args.bf16, device),
         "ranks": distributed.world_size(),
     }
     report.write_json(out / "results.json", results)

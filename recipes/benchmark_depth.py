@@ -103,7 +103,8 @@ def evaluate_run(args: Args, path: str, out: Path) -> dict:
             continue
         rule = how if isinstance(how, DepthRule) else None
         r = evaluate_agent(agent, prefix=None if rule else how, depth=rule, episodes_per_task=args.episodes,
-                           num_envs=agent.meta.get("num_envs", 8), seed=seed, progress=False)
+                           num_envs=agent.meta.get("num_envs", 8), max_steps=agent.meta.get("max_steps"), seed=seed,
+                           parallel=not args.quick, progress=False)
         report.write_json(file, r)
         results[name] = r
         print(f"  {name}: success {r['success']:.3f}, {r['mean_tokens']:.2f} ids per decision ({r['seconds']:.0f} s)",

@@ -29,6 +29,7 @@ import tyro
 from torchrl_oat import keys, metrics, report
 from torchrl_oat.config import parse_fields
 from torchrl_oat.demos import generate_demos, load_demos
+from torchrl_oat.device import use_bf16
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizer_training import BATCH_SIZE, suite_fields, train_config, train_tokenizer
 from torchrl_oat.tokenizers.factory import build_tokenizer
@@ -101,7 +102,8 @@ def step_costs(specs: list[tuple[str, dict, dict]], windows: DemoWindows, rounds
     times = {name: [] for name in probes}
     for _ in range(rounds):
         for name, probe in probes.items():
-            rate = metrics.train_throughput(probe, x, bf16=True, batch=BATCH_SIZE, steps=20, clock=time.process_time)
+            rate = metrics.train_throughput(probe, x, bf16=use_bf16(None, x.device), batch=BATCH_SIZE, steps=20,
+                                            clock=time.process_time)
             times[name].append(BATCH_SIZE / rate)
     return {name: statistics.median(t) for name, t in times.items()}
 

@@ -26,7 +26,7 @@ from torchrl_oat import report
 from torchrl_oat.agent import TokenAgent, load_agent
 from torchrl_oat.demos import package_versions
 from torchrl_oat.device import resolve_device
-from torchrl_oat.envs import resolve_tasks
+from torchrl_oat.envs import QUICK_MAX_STEPS, resolve_tasks
 from torchrl_oat.evaluation import evaluate_agent
 from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.rl import RLConfig, finetune
@@ -73,6 +73,9 @@ class Args:
     """KL penalty to the BC policy (0: none)."""
     entropy_coef: float = RLConfig.entropy_coef
     """Entropy bonus (0: none)."""
+    max_steps: int | None = None
+    """Simulator steps per episode, in fine-tuning and evaluation (default: the agent's bc_oat evaluation cap,
+    else the suite's; --quick: 48)."""
     eval_episodes: int = 100
     """Evaluation episodes per task, before and after (the same seeds)."""
     eval_every: int = 0
@@ -106,6 +109,7 @@ def main(args: Args) -> dict:
     eval_seed, eval_envs = bc.get("seed", 0), args.num_envs_eval or bc.get("num_envs", 8)
     task_set = agent.tasks
     tasks = task_set if args.tasks is None else resolve_tasks(agent.suite, args.tasks)
+    args.max_steps = args.max_steps or bc.get("max_steps") or (QUICK_MAX_STEPS if args.quick else None)
     if args.quick:
         args.iterations, args.group_size, args.num_envs, args.trajs_per_iter = 2, 2, 2, 4
         args.eval_episodes = args.curve_episodes = 1
@@ -126,7 +130,7 @@ def main(args: Args) -> dict:
             return json.loads(path.read_text())
         current = TokenAgent(tok, policy, suite=agent.suite, tasks=task_set, num_exec=agent.num_exec)
         result = evaluate_agent(current, tasks, prefix=k, episodes_per_task=episodes, num_envs=eval_envs,
-                                seed=eval_seed, collector=args.collector, workers=args.workers,
+                                max_steps=cfg.max_steps, seed=eval_seed, collector=args.collector, workers=args.workers,
                                 ray_address=args.ray_address)
         if name in ("before", "after"):
             report.write_json(path, result)

@@ -3,8 +3,9 @@
     python recipes/train_tokenizer.py --tokenizer oat --demos runs/demos/mt4 --out runs/tok/oat.pt
     python recipes/train_tokenizer.py --tokenizer fast --demos runs/demos/mt4 --out runs/tok/fast.pt
 
-Learned tokenizers (oat, oatx, quest, faster) train with the package's fit loop: bf16 autocast, EMA weights,
-a CSV log next to the output, and an atomic checkpoint that ``--resume`` continues from. Started by
+Learned tokenizers (oat, oatx, quest, faster) train with the package's fit loop: bf16 autocast where the
+hardware computes bf16, EMA weights, a CSV log next to the output, and an atomic checkpoint that ``--resume``
+continues from. Started by
 ``torchrun --nproc-per-node N recipes/train_tokenizer.py ...`` the same command trains data-parallel (the
 batch is split over the ranks; rank 0 writes the checkpoint, the log and the tokenizer).
 """
@@ -45,8 +46,8 @@ class Args:
     """Seeds the split, the initialisation and the batches."""
     balance_tasks: bool | None = None
     """Batches weigh every task the same (default: when the tasks' window counts differ by over 2x)."""
-    bf16: bool = True
-    """bf16 autocast (faster on this CPU)."""
+    bf16: bool | None = None
+    """bf16 autocast (default: where the CPU or GPU computes bf16 natively, fp32 elsewhere)."""
     device: str = "cpu"
     """Where the tokenizer trains: cpu or cuda[:N] (under torchrun, cuda is each rank's local GPU)."""
     resume: bool = False

@@ -275,32 +275,38 @@ def test_benchmark_oat_objectives_rejects_bad_variants(tmp_path):
 
 
 def test_benchmark_bc_quick_end_to_end(tmp_path):
-    """oat, none and none@wall over two seeds: the aggregate has a row per (method, k), every interval holds
-    its mean, the wall-matched baseline got OAT's training seconds in steps, and a rerun trains nothing."""
-    out, docs = tmp_path / "bench", tmp_path / "docs" / "mt4"
-    args = ("recipes/benchmark_bc.py", "--quick", "--tokenizers", "none@wall", "--seeds", "0", "1", "--out", str(out),
-            "--demos-root", str(tmp_path / "demos"), "--docs", str(docs))
+    """oat, none and none@wall on one seed, run; a second seed's runs (copies, to keep the test short) join the
+    aggregate: a row per (method, k), every interval holds its mean, the wall-matched baseline got OAT's
+    training seconds in steps, and a rerun trains nothing."""
+    out, docs, demos = tmp_path / "bench", tmp_path / "docs" / "mt4", str(tmp_path / "demos")
+    common = ("recipes/benchmark_bc.py", "--quick", "--tokenizers", "none@wall", "--out", str(out),
+              "--demos-root", demos)
+    run(*common, "--seeds", "0")
+    oat, plain, wall = (json.loads((out / f"{m}-seed0" / "results.json").read_text())
+                        for m in ("oat", "none", "none-wall"))
+    per_step = plain["train_seconds"]["policy"] / plain["policy_steps"]
+    assert wall["policy_steps"] == max(1, round(sum(oat["train_seconds"].values()) / per_step))
+    for method in ("oat", "none", "none-wall"):
+        results = json.loads((out / f"{method}-seed0" / "results.json").read_text())
+        results["config"]["seed"] = 1
+        (out / f"{method}-seed1").mkdir()
+        (out / f"{method}-seed1" / "results.json").write_text(json.dumps(results))
+    args = (*common, "--seeds", "0", "1", "--docs", str(docs))
     printed = run(*args)
+    assert "bc_oat.py --tokenizer" not in printed, "finished runs are skipped"
     summary = json.loads((docs.with_suffix(".json")).read_text())
     table = summary["table"]
     assert list(table) == ["oat", "none", "none@wall"] and summary["machine"]["cpu"]
     assert set(table["oat"]["by_k"]) == {"1", "2", "4", "8"} and list(table["none"]["by_k"]) == ["chunk"]
     for entry in table.values():
+        assert entry["seeds"] == [0, 1]
         for row in entry["by_k"].values():
             s = row["success"]
             assert s["low"] <= s["mean"] <= s["high"] and s["seeds"] == 2 and s["episodes"] == 8
     assert table["oat"]["by_k"]["8"]["val_mse"]["n"] == 2 and table["none"]["by_k"]["chunk"]["val_mse"] is None
-    for seed in (0, 1):
-        oat = json.loads((out / f"oat-seed{seed}" / "results.json").read_text())
-        plain = json.loads((out / f"none-seed{seed}" / "results.json").read_text())
-        wall = json.loads((out / f"none-wall-seed{seed}" / "results.json").read_text())
-        per_step = plain["train_seconds"]["policy"] / plain["policy_steps"]
-        assert wall["policy_steps"] == max(1, round(sum(oat["train_seconds"].values()) / per_step))
     assert "| none@wall | chunk |" in printed and docs.with_suffix(".png").exists() and (out / "results.md").exists()
-    again = run(*args)  # finished runs are skipped and counted once
-    assert "bc_oat.py --tokenizer" not in again and json.loads(docs.with_suffix(".json").read_text())["table"] == table
     partial = run("recipes/benchmark_bc.py", "--quick", "--aggregate-only", "--tokenizers", "oat", "oatx", "--seeds",
-                  "0", "1", "2", "--out", str(out), "--demos-root", str(tmp_path / "demos"))
+                  "0", "1", "2", "--out", str(out), "--demos-root", demos)
     summary = json.loads((out / "results.json").read_text())  # runs nothing; oatx has no finished run
     assert list(summary["table"]) == ["oat"] and summary["table"]["oat"]["seeds"] == [0, 1] and "== " not in partial
 

@@ -1,5 +1,5 @@
-"""Where models run: device names checked once, bf16 autocast by device type, and a bridge that lets a policy
-on an accelerator drive envs that step on the CPU.
+"""Where models run: device names checked once, bf16 autocast by device type (on by default only where the
+hardware computes bf16), and a bridge that lets a policy on an accelerator drive envs that step on the CPU.
 
 Examples:
     >>> resolve_device("cpu")
@@ -10,6 +10,8 @@ Examples:
     >>> with autocast(torch.device("cpu"), enabled=True):
     ...     (torch.ones(2, 2) @ torch.ones(2, 2)).dtype
     torch.bfloat16
+    >>> use_bf16(False, torch.device("cpu")), use_bf16(None, torch.device("cpu")) == native_bf16(torch.device("cpu"))
+    (False, True)
 """
 
 from __future__ import annotations
@@ -46,6 +48,23 @@ def module_device(module: nn.Module) -> torch.device:
     return torch.device("cpu")
 
 
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` computes bf16 in hardware: a CUDA device with bf16 support, or a CPU with AMX or
+    AVX512-BF16. Elsewhere bf16 is emulated and far slower than fp32 (an AVX2-only CPU: a 512 × 512 matmul
+    68× slower, an OAT training step 15×)."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type != "cpu":
+        return False
+    checks = (getattr(torch.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
+    return any(check() for check in checks if check is not None)
+
+
+def use_bf16(flag: bool | None, device: torch.device) -> bool:
+    """A training config's ``bf16`` setting resolved on ``device``: ``None`` means "where it is native"."""
+    return native_bf16(device) if flag is None else bool(flag)
+
+
 def autocast(device: torch.device, enabled: bool = True):
     """bf16 autocast on ``device``'s type (CPU or CUDA); a no-op context when not ``enabled``."""
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled)
@@ -69,4 +88,4 @@ class OnDevice(Wrapper):
         return tensordict.update(out.select(*self.out_keys).to(tensordict.device or "cpu"))
 
 
-__all__ = ["OnDevice", "autocast", "module_device", "resolve_device", "synchronize"]
+__all__ = ["OnDevice", "autocast", "module_device", "native_bf16", "resolve_device", "synchronize", "use_bf16"]

@@ -23,6 +23,8 @@ from pathlib import Path
 import matplotlib
 import torch
 
+from torchrl_oat.device import native_bf16
+
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
@@ -42,11 +44,13 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 
 
 def machine() -> dict:
-    """What a timing or a bf16 result depends on: the CPU model, whether it has AMX, cores and torch threads."""
+    """What a timing or a bf16 result depends on: the CPU model, whether it has AMX, whether it computes bf16
+    natively (AMX or AVX512-BF16: training then runs under bf16 autocast by default), cores and torch threads."""
     info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
     cpu = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")),
                platform.processor() or platform.machine())
-    return {"cpu": cpu, "amx": "amx_bf16" in info, "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads()}
+    return {"cpu": cpu, "amx": "amx_bf16" in info, "native_bf16": native_bf16(torch.device("cpu")),
+            "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads()}
 
 
 def save_figure(fig, path: str | os.PathLike) -> None:

@@ -49,7 +49,7 @@ from tqdm.auto import tqdm
 
 from torchrl_oat import distributed
 from torchrl_oat.checkpoint import write_atomic
-from torchrl_oat.device import autocast, module_device
+from torchrl_oat.device import autocast, module_device, use_bf16
 
 
 @dataclass
@@ -74,9 +74,10 @@ class TrainConfig:
     """EMA decay at step n is ``min(ema_max, 1 - (1 + n) ** -ema_power)``."""
     ema_max: float = 0.9999
     """Largest EMA decay."""
-    bf16: bool = True
-    """Autocast the forward pass to bfloat16 on the model's device (a real speed-up on CPUs with AMX, and on
-    CUDA)."""
+    bf16: bool | None = None
+    """Autocast the forward pass to bfloat16 on the model's device. ``None`` (default): where the device computes
+    bf16 natively (CPUs with AMX or AVX512-BF16, CUDA: a 2× speed-up there), fp32 elsewhere (on an AVX2-only CPU
+    bf16 is emulated and a training step ~15× slower)."""
     max_seconds: float | None = None
     """Stop early once training has run this long (the schedule still spans ``steps``)."""
     log_every: int = 50
@@ -151,6 +152,7 @@ def fit(
         objective = DistributedDataParallel(objective, device_ids=[device] if device.type == "cuda" else None,
                                             find_unused_parameters=True)
     optimizer, schedule = make_optimizer(model, cfg)
+    bf16 = use_bf16(cfg.bf16, device)
     # parameters only: the buffers (normaliser statistics, masks) are constants copied with the model
     ema = AveragedModel(model, multi_avg_fn=ema_multi_avg_fn(cfg.ema_power, cfg.ema_max))
     step, elapsed = 0, 0.0
@@ -193,7 +195,7 @@ def fit(
             batch = batch.to(device, non_blocking=True)
         if hasattr(model, "set_progress"):  # a curriculum (OAT's nested-dropout warm-up) follows the run
             model.set_progress(step / cfg.steps)
-        with autocast(device, enabled=cfg.bf16):
+        with autocast(device, enabled=bf16):
             loss, info = objective(batch)
         if distributed.any_rank(not math.isfinite(loss.item())):  # every rank stops, not only the one that saw it
             raise FloatingPointError(f"{log_prefix}: loss became {loss.item()} at step {step}"

@@ -26,6 +26,8 @@ from torchrl_oat.envs.task_env import TaskEnv
 SUITES = ("metaworld", "robosuite", "dm_control")
 DEFAULT_MAX_STEPS = {"metaworld": 200, "robosuite": 400, "dm_control": 1000}
 """Episode caps when none is given (MetaWorld: the OAT authors' 200; robosuite's experts need up to ~300)."""
+QUICK_MAX_STEPS = 48
+"""Episode cap of the recipes' ``--quick`` smoke runs (three decisions of 16 actions)."""
 TASK_SETS = {
     "metaworld": {"mt4": _mw.MT4},
     "robosuite": {"robomimic": _rs.ROBOMIMIC, "all": tuple(_rs.TASKS)},
@@ -138,5 +140,5 @@ def make_env(
     )
 
 
-__all__ = ["DEFAULT_MAX_STEPS", "SUITES", "TASK_SETS", "TaskEnv", "canonical_task", "episode_seed", "make_env",
-           "resolve_tasks", "valid_tasks"]
+__all__ = ["DEFAULT_MAX_STEPS", "QUICK_MAX_STEPS", "SUITES", "TASK_SETS", "TaskEnv", "canonical_task", "episode_seed",
+           "make_env", "resolve_tasks", "valid_tasks"]
