@@ -247,6 +247,19 @@ def test_benchmark_latency_recipe(tmp_path):
     assert "Bin / OAT8" in stdout and "OAT8 / BAR" in stdout
 
 
+def test_benchmark_precision_recipe(tmp_path):
+    import torch
+
+    from torchrl_oat.device import native_bf16
+
+    out = tmp_path / "precision.json"
+    stdout = run("recipes/benchmark_precision.py", "--quick", "--kinds", "oat", "--out", str(out))
+    results = json.loads(out.read_text())
+    assert results["native_bf16"] is native_bf16(torch.device("cpu")) is results["machine"]["native_bf16"]
+    assert all(v > 0 for v in results["train_chunks_per_s"]["oat"].values()) and results["matmul_ms"]["bf16"] > 0
+    assert f"training default {'bf16' if results['native_bf16'] else 'fp32'}" in stdout
+
+
 def test_benchmark_oat_objectives_recipe(tmp_path):
     out = tmp_path / "bench"
     args = ["recipes/benchmark_oat_objectives.py", "--quick", "--seeds", "0", "1", "--tasks", "coffee-pull",

@@ -102,3 +102,25 @@ def test_the_ema_copy_keeps_the_models_learned_buffers():
     model = Counting()
     ema = fit(model, lambda: torch.ones(4), TrainConfig(steps=7, warmup=1, progress=False))
     assert model.seen.item() == 7 and ema.module.seen.item() == 7
+
+
+class RecordsPrecision(Quadratic):
+    """Records the dtype a matmul gets inside ``loss``: bf16 under autocast, fp32 without."""
+
+    def loss(self, batch):
+        self.dtype = (self.w[None] @ self.w[:, None]).dtype
+        return super().loss(batch)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_bf16_by_default_only_where_the_hardware_computes_it(monkeypatch, native):
+    import torchrl_oat.device as device
+
+    monkeypatch.setattr(device.torch.cpu, "_is_amx_tile_supported", lambda: native)
+    monkeypatch.setattr(device.torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    assert device.native_bf16(torch.device("cpu")) is native
+    for flag, expected in ((None, torch.bfloat16 if native else torch.float32), (True, torch.bfloat16),
+                           (False, torch.float32)):
+        model = RecordsPrecision()
+        fit(model, lambda: torch.zeros(2), TrainConfig(steps=2, warmup=1, progress=False, bf16=flag))
+        assert model.dtype == expected, (flag, native)

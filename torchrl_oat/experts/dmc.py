@@ -14,13 +14,10 @@ equation (``scipy.linalg.solve_discrete_are``) and drives the state to the goal 
 from __future__ import annotations
 
 import numpy as np
-import torch
 from scipy.linalg import solve_discrete_are
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 
-from torchrl_oat import keys
 from torchrl_oat.envs.task_env import TaskEnv
+from torchrl_oat.experts.scripted import ScriptedExpert
 
 
 def lqr_gain(physics, qpos_goal: np.ndarray, q_pos: float, q_vel: float, r: float, sub_steps: int) -> np.ndarray:
@@ -58,7 +55,7 @@ def lqr_gain(physics, qpos_goal: np.ndarray, q_pos: float, q_vel: float, r: floa
     return np.linalg.solve(rr + b_step.T @ p @ b_step, b_step.T @ p @ a_step)
 
 
-class LQRExpert(TensorDictModuleBase):
+class LQRExpert(ScriptedExpert):
     """Drives a dm_control task to its goal state; writes ``"action" [D]`` (zero-padded to the env's action).
 
     Args:
@@ -66,9 +63,6 @@ class LQRExpert(TensorDictModuleBase):
         q_pos, q_vel, r: LQR weights (see :func:`lqr_gain`).
         wrap: indices of joint positions whose error is an angle (wrapped to [-pi, pi)).
     """
-
-    in_keys = [keys.OBS]
-    out_keys = [keys.ACTION]
 
     def __init__(self, env: TaskEnv, q_pos: float = 1.0, q_vel: float = 0.1, r: float = 0.01,
                  wrap: tuple[int, ...] = ()):
@@ -102,12 +96,6 @@ class LQRExpert(TensorDictModuleBase):
         out = np.zeros(self.action_size)
         out[: u.shape[0]] = np.clip(u, -1.0, 1.0)
         return out
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if tensordict.batch_dims:
-            raise ValueError(f"{type(self).__name__} drives a single (unbatched) env")
-        tensordict.set(keys.ACTION, torch.as_tensor(self.act(), dtype=torch.float32))
-        return tensordict
 
 
 class PointMassExpert(LQRExpert):

@@ -16,13 +16,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 from scipy.spatial.transform import Rotation
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 
-from torchrl_oat import keys
 from torchrl_oat.envs.task_env import TaskEnv
+from torchrl_oat.experts.scripted import ScriptedExpert
 
 POS_SCALE = 0.05  # OSC_POSE output_max for position (m per step at |action| = 1)
 ROT_SCALE = 0.5  # ... and for rotation (rad per step)
@@ -63,7 +60,7 @@ class Phase:
     yaw_tol: float = np.inf
 
 
-class WaypointExpert(TensorDictModuleBase):
+class WaypointExpert(ScriptedExpert):
     """Runs a robosuite waypoint plan; writes ``"action" [7]`` (delta position, delta rotation, gripper).
 
     Args:
@@ -72,9 +69,6 @@ class WaypointExpert(TensorDictModuleBase):
         noise: standard deviation of Gaussian noise added to the position and rotation actions.
         seed: seeds the noise.
     """
-
-    in_keys = [keys.OBS]
-    out_keys = [keys.ACTION]
 
     def __init__(
         self,
@@ -150,12 +144,6 @@ class WaypointExpert(TensorDictModuleBase):
             pos = pos + self._rng.normal(0.0, self.noise, 3)
             rot = rot + self._rng.normal(0.0, self.noise, 3)
         return np.clip(np.concatenate([pos, rot, [phase.grip]]), -1.0, 1.0)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if tensordict.batch_dims:
-            raise ValueError("WaypointExpert drives a single (unbatched) env")
-        tensordict.set(keys.ACTION, torch.as_tensor(self.act(), dtype=torch.float32))
-        return tensordict
 
 
 def _wrap(angle: float, period: float = 2 * np.pi) -> float:
