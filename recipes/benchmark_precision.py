@@ -1,6 +1,6 @@
 """fp32 against bf16 autocast on this machine: what the training default (``bf16=None``) picks, and why.
 
-    python recipes/benchmark_precision.py                 # the default-size learned tokenizers and the policy
+    python recipes/benchmark_precision.py                 # the default-size learned tokenizers
     python recipes/benchmark_precision.py --quick         # a smoke run (tiny models, few steps)
 
 Prints whether the CPU computes bf16 natively (AMX or AVX512-BF16: then training autocasts to bf16 by
@@ -53,9 +53,12 @@ def main(args: Args) -> dict:
     torch.manual_seed(0)
     x = torch.rand(64, 32, 4) * 2 - 1
     norm = ActionNormalizer.fit(x.reshape(-1, 4))
-    small = {"width": 32, "encoder_depth": 1, "decoder_depth": 1} if args.quick else {}
-    toks = {kind: build_tokenizer(kind, norm, 32, **(small if kind in ("oat", "oatx") else {}))
-            for kind in args.kinds}
+    def small(kind: str) -> dict:  # --quick: the sizes bc_oat --quick uses
+        if not args.quick:
+            return {}
+        return {"width": 32, "encoder_depth": 1, "decoder_depth": 1} if kind in ("oat", "oatx") else {"width": 32}
+
+    toks = {kind: build_tokenizer(kind, norm, 32, **small(kind)) for kind in args.kinds}
     rates = {kind: {"fp32": [], "bf16": []} for kind in toks}
     for _ in range(args.rounds):
         for kind, tok in toks.items():
