@@ -51,7 +51,7 @@ def module_device(module: nn.Module) -> torch.device:
 def native_bf16(device: torch.device) -> bool:
     """Whether ``device`` computes bf16 in hardware: a CUDA device with bf16 support, or a CPU with AMX or
     AVX512-BF16. Elsewhere bf16 is emulated and far slower than fp32 (an AVX2-only CPU: a 512 × 512 matmul
-    68× slower, an OAT training step 15×)."""
+    64–68× slower, an OAT training step 12–15×)."""
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
     if device.type != "cpu":
