@@ -77,7 +77,7 @@ class TrainConfig:
     bf16: bool | None = None
     """Autocast the forward pass to bfloat16 on the model's device. ``None`` (default): where the device computes
     bf16 natively (CPUs with AMX or AVX512-BF16, CUDA: a 2× speed-up there), fp32 elsewhere (on an AVX2-only CPU
-    bf16 is emulated and a training step ~15× slower)."""
+    bf16 is emulated and a training step 12–15× slower)."""
     max_seconds: float | None = None
     """Stop early once training has run this long (the schedule still spans ``steps``)."""
     log_every: int = 50
