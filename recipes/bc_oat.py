@@ -35,7 +35,7 @@ from torchrl_oat.device import module_device, use_bf16
 from torchrl_oat.envs import QUICK_MAX_STEPS
 from torchrl_oat.evaluation import evaluate_agent, latency_by_prefix
 from torchrl_oat.policy import TokenPolicy
-from torchrl_oat.tokenizer_training import train_config, train_tokenizer
+from torchrl_oat.tokenizer_training import quick_fields, train_config, train_tokenizer
 from torchrl_oat.tokenizers import load_tokenizer
 from torchrl_oat.tokenizers.factory import KINDS
 from torchrl_oat.tokenizers.oat import OAT_REFERENCE
@@ -169,8 +169,7 @@ def main(args: Args) -> dict:
         else:
             reference = OAT_REFERENCE if args.objective == "reference" else {}
             overrides = {"bf16": args.bf16} | ({"steps": args.tokenizer_steps} if args.tokenizer_steps else {})
-            model = ({"width": 32, "encoder_depth": 1, "decoder_depth": 1} if args.tokenizer in ("oat", "oatx")
-                     else {"width": 32}) if args.quick and args.tokenizer in ("oat", "oatx", "quest", "faster") else {}
+            model = quick_fields(args.tokenizer) if args.quick else {}
             model |= reference  # OATConfig fields
             model |= tok_fields
             tick = time.perf_counter()

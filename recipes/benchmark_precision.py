@@ -21,6 +21,7 @@ import tyro
 from torchrl_oat import metrics, report
 from torchrl_oat.device import native_bf16
 from torchrl_oat.normalize import ActionNormalizer
+from torchrl_oat.tokenizer_training import quick_fields
 from torchrl_oat.tokenizers.factory import build_tokenizer
 
 
@@ -53,12 +54,8 @@ def main(args: Args) -> dict:
     torch.manual_seed(0)
     x = torch.rand(64, 32, 4) * 2 - 1
     norm = ActionNormalizer.fit(x.reshape(-1, 4))
-    def small(kind: str) -> dict:  # --quick: the sizes bc_oat --quick uses
-        if not args.quick:
-            return {}
-        return {"width": 32, "encoder_depth": 1, "decoder_depth": 1} if kind in ("oat", "oatx") else {"width": 32}
-
-    toks = {kind: build_tokenizer(kind, norm, 32, **small(kind)) for kind in args.kinds}
+    toks = {kind: build_tokenizer(kind, norm, 32, **(quick_fields(kind) if args.quick else {}))
+            for kind in args.kinds}
     rates = {kind: {"fp32": [], "bf16": []} for kind in toks}
     for _ in range(args.rounds):
         for kind, tok in toks.items():

@@ -38,6 +38,14 @@ def train_config(kind: str, **overrides) -> TrainConfig:
     return TrainConfig(**{**TRAIN_DEFAULTS.get(kind, {}), **overrides})
 
 
+def quick_fields(kind: str) -> dict[str, Any]:
+    """The tiny model sizes of the recipes' ``--quick`` smoke runs (width 32; OAT and OAT× one layer each way);
+    nothing for the kinds without a network."""
+    if kind in ("oat", "oatx"):
+        return {"width": 32, "encoder_depth": 1, "decoder_depth": 1}
+    return {"width": 32} if kind in ("quest", "faster") else {}
+
+
 def suite_fields(kind: str, suite: str | None) -> dict[str, Any]:
     """The config fields a ``kind`` takes from the demos' suite: FASTER's ``dim_groups`` (patches by physical
     meaning, :data:`~torchrl_oat.tokenizers.faster.DIM_GROUPS`); nothing for the other kinds."""
