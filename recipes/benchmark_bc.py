@@ -176,9 +176,7 @@ def markdown(table: dict, header: str) -> str:
 
 def plot(table: dict, path: Path) -> None:
     """Success against k with 95% intervals per tokenizer; the continuous baselines and the expert as lines."""
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.8))
+    fig, ax = report.subplots(figsize=(6, 3.8))
     ks = sorted({int(k) for e in table.values() for k in e["by_k"] if k.isdigit()})
     for i, (method, entry) in enumerate(table.items()):
         rows = entry["by_k"]

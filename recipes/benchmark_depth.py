@@ -157,10 +157,8 @@ def markdown(table: dict, header: str) -> str:
 
 
 def plot(table: dict, frontier: Path, histogram: Path) -> None:
-    import matplotlib.pyplot as plt
-
     rows = table["configs"]
-    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    fig, ax = report.subplots(figsize=(5.5, 3.6))
     labels = {"k": "fixed k", "confidence": "stop when confident", "uncertain": "stop when uncertain",
               "refinement": "refinement rule"}
     for group, marker, color in (("k", "o-", "C0"), ("confidence", "s", "C1"), ("uncertain", "D", "C3"),
@@ -182,7 +180,7 @@ def plot(table: dict, frontier: Path, histogram: Path) -> None:
     report.save_figure(fig, frontier)
     adaptive = [n for n in rows if not n.startswith("k")]
     tasks = list(rows[adaptive[0]]["tokens_by_task"]) if adaptive else []
-    fig, axes = plt.subplots(1, max(1, len(adaptive)), figsize=(2.6 * max(1, len(adaptive)), 2.8), squeeze=False)
+    fig, axes = report.subplots(1, max(1, len(adaptive)), figsize=(2.6 * max(1, len(adaptive)), 2.8), squeeze=False)
     for ax, name in zip(axes[0], adaptive, strict=False):
         counts = rows[name]["tokens_by_task"]
         lengths = sorted({int(k) for c in counts.values() for k in c})

@@ -14,17 +14,13 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
+import torch
+import tyro
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
-import tyro  # noqa: E402
-
-from torchrl_oat import keys, metrics, report  # noqa: E402
-from torchrl_oat.demos import load_demos  # noqa: E402
-from torchrl_oat.tokenizer_training import TRAIN_DEFAULTS, train_config, train_tokenizer  # noqa: E402
-from torchrl_oat.windows import DemoWindows  # noqa: E402
+from torchrl_oat import keys, metrics, report
+from torchrl_oat.demos import load_demos
+from torchrl_oat.tokenizer_training import TRAIN_DEFAULTS, train_config, train_tokenizer
+from torchrl_oat.windows import DemoWindows
 
 
 @dataclass
@@ -61,7 +57,7 @@ def main(args: Args) -> None:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     report.write_json(out, {"tokenizer": args.tokenizer, "steps": steps, "curve": curve})
-    fig, ax = plt.subplots(figsize=(5, 3.5))
+    fig, ax = report.subplots(figsize=(5, 3.5))
     for k in curve[-1]["mse_by_prefix"]:
         ax.plot([c["train_seconds"] / 60 for c in curve], [c["mse_by_prefix"][k] for c in curve], marker="o",
                 label=f"k = {k}")

@@ -9,9 +9,10 @@ A variant is ``name:field=value,...`` over the default OAT tokenizer: fields of 
 ``kind=oatx``...); ``reference`` is the OAT reference's objective and ``default`` the package default. Every
 variant gets the wall time of the first one's ``steps``: its per-step cost is timed first and its step count
 scaled to match (the cosine schedule spans the scaled count). Seeds run in turn (each on its own demos,
-generated if missing), each (variant, seed) result is written atomically and skipped when present, and the
-table — validation MSE by prefix (whole chunk and the executed part), per-register entropy, steps per minute,
-wall time, the spread of the k = 8 MSE over seeds — goes to ``<out>/results.{json,md}``.
+generated if missing; ``--demos-seed`` puts every seed on one seed's demos), each (variant, seed) result is
+written atomically and skipped when present, and the table — validation MSE by prefix (whole chunk and the
+executed part), per-register entropy, steps per minute, wall time, the spread of the k = 8 MSE over seeds — goes
+to ``<out>/results.{json,md}``.
 """
 
 from __future__ import annotations
@@ -46,6 +47,9 @@ class Args:
     """``name:field=value,...`` (or the presets ``reference``, ``default``); the first sets the wall budget."""
     seeds: list[int] = field(default_factory=lambda: [0, 1])
     """Seeds: each draws its own demos, split, initialisation and batches."""
+    demos_seed: int | None = None
+    """Train every seed on the demos and split of this seed instead of its own: the seeds then differ only in
+    initialisation and batches, which separates the two sources of the seed spread."""
     out: str = "runs/bench/oat_objectives"
     """Output directory (one JSON per run, the aggregate table)."""
     tasks: str = "mt4"
@@ -156,16 +160,18 @@ def main(args: Args) -> dict:
                  for n, m, t in specs]
     out = Path(args.out)
     runs = []
+    suffix = "" if args.demos_seed is None else f"-demos{args.demos_seed}"
     for seed in args.seeds:
+        data_seed = seed if args.demos_seed is None else args.demos_seed
         tasks = args.tasks.replace(",", "+")
-        demos_dir = Path(args.demos_root) / f"metaworld-{tasks}-{args.demos_per_task}-seed{seed}"
+        demos_dir = Path(args.demos_root) / f"metaworld-{tasks}-{args.demos_per_task}-seed{data_seed}"
         demos = load_demos(demos_dir) if (demos_dir / "meta.json").exists() else generate_demos(
-            "metaworld", args.tasks, episodes=args.demos_per_task, out=demos_dir, seed=seed)
-        windows = DemoWindows(demos, seed=seed)
-        todo = any(not (out / f"{name}-seed{seed}.json").exists() for name, _, _ in specs)
+            "metaworld", args.tasks, episodes=args.demos_per_task, out=demos_dir, seed=data_seed)
+        windows = DemoWindows(demos, seed=data_seed)
+        todo = any(not (out / f"{name}-seed{seed}{suffix}.json").exists() for name, _, _ in specs)
         cost = step_costs(specs, windows) if todo else {}
         for name, model, train in specs:
-            path = out / f"{name}-seed{seed}.json"
+            path = out / f"{name}-seed{seed}{suffix}.json"
             if path.exists():
                 runs.append(json.loads(path.read_text()))
                 continue
@@ -174,7 +180,7 @@ def main(args: Args) -> dict:
             first_steps = train_config(first_model.get("kind", "oat"), **first_train).steps
             steps = max(1, round(first_steps * cost[first_name] / cost[name]))
             torch.manual_seed(seed)
-            result = {"seed": seed, "step_seconds_probe": cost[name],
+            result = {"seed": seed, "demos_seed": data_seed, "step_seconds_probe": cost[name],
                       **run_one(name, dict(model), train, windows, steps, args)}
             report.write_json(path, result)
             logging.info("%s seed %d: %d steps in %.0f s, MSE by prefix %s", name, seed, steps, result["wall_s"],
@@ -184,7 +190,9 @@ def main(args: Args) -> dict:
     machine = report.machine()
     summary = {"rows": rows, "runs": runs, "machine": machine}
     report.write_json(out / "results.json", summary)
-    report.write_text(out / "results.md", f"CPU: {machine['cpu']} (AMX: {machine['amx']})\n\n{table(rows)}")
+    demos = "each seed's own" if args.demos_seed is None else f"seed {args.demos_seed}'s, for every seed"
+    report.write_text(out / "results.md", f"CPU: {machine['cpu']} (AMX: {machine['amx']}); demos: {demos}\n\n"
+                      f"{table(rows)}")
     print(table(rows))
     return summary
 

@@ -16,17 +16,13 @@ import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import matplotlib
+import torch
+import tyro
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
-import tyro  # noqa: E402
-
-from torchrl_oat import keys, metrics, report  # noqa: E402
-from torchrl_oat.demos import load_demos  # noqa: E402
-from torchrl_oat.tokenizers import load_tokenizer  # noqa: E402
-from torchrl_oat.windows import DemoWindows  # noqa: E402
+from torchrl_oat import keys, metrics, report
+from torchrl_oat.demos import load_demos
+from torchrl_oat.tokenizers import load_tokenizer
+from torchrl_oat.windows import DemoWindows
 
 
 @dataclass
@@ -82,7 +78,7 @@ def table(results: dict) -> str:
 
 
 def plot(results: dict, toks: dict, val_x: torch.Tensor, out: Path) -> None:
-    fig, ax = plt.subplots(figsize=(5, 3.5))
+    fig, ax = report.subplots(figsize=(5, 3.5))
     for name, r in results.items():
         mse = r["mse_by_prefix"]
         if "full" in mse:
@@ -98,7 +94,7 @@ def plot(results: dict, toks: dict, val_x: torch.Tensor, out: Path) -> None:
     name, tok = prefix[0]
     x = val_x[len(val_x) // 3]
     ids = tok.encode_normalized(x[None])
-    fig, axes = plt.subplots(1, tok.action_dim, figsize=(3 * tok.action_dim, 2.6), squeeze=False)
+    fig, axes = report.subplots(1, tok.action_dim, figsize=(3 * tok.action_dim, 2.6), squeeze=False)
     for d, ax in enumerate(axes[0]):
         ax.plot(x[:, d], "k", lw=2, label="ground truth")
         for k in metrics.prefix_lengths_for(tok):

@@ -1,5 +1,10 @@
-"""Each recipe end to end as a subprocess, on tiny budgets."""
+"""Each recipe end to end on tiny budgets: once as a subprocess (its command line as a user types it), and its
+further runs (reruns that resume, other flags) in this process, where they skip the ~8 s of imports a fresh
+interpreter pays."""
 
+import contextlib
+import importlib.util
+import io
 import json
 import os
 import subprocess
@@ -19,6 +24,48 @@ def run(*args, timeout=600):
     return proc.stdout
 
 
+def recipe(name: str):
+    """A recipe script imported as a module ``recipe_<name>`` (each script's ``main(Args)`` is its whole command
+    line)."""
+    if f"recipe_{name}" not in sys.modules:
+        spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module  # its dataclasses resolve their annotations through it
+        spec.loader.exec_module(module)
+    return sys.modules[f"recipe_{name}"]
+
+
+def here(name: str, *flags: str) -> str:
+    """Run a recipe in this process with ``flags`` as its command line; returns what it printed. Torch's thread
+    count and global generator are restored after it (recipes set both)."""
+    import torch
+    import tyro
+
+    module = recipe(name)
+    threads, rng = torch.get_num_threads(), torch.random.get_rng_state()
+    printed = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(printed):
+            module.main(tyro.cli(module.Args, args=list(flags)))
+    finally:
+        torch.set_num_threads(threads)
+        torch.random.set_rng_state(rng)
+    return printed.getvalue()
+
+
+def refusal(name: str, *flags: str) -> str:
+    """What the recipe says when it refuses ``flags``, run in this process: the checks come before any work, and
+    a subprocess per bad flag costs its ~8 s of imports (``test_bc_oat_refuses_in_a_subprocess_too`` checks
+    that the command line's exit status and stderr carry the same message)."""
+    import tyro
+
+    module = recipe(name)
+    with pytest.raises((SystemExit, ValueError, FileNotFoundError)) as err:
+        module.main(tyro.cli(module.Args, args=list(flags)))
+    assert not isinstance(err.value, SystemExit) or err.value.code not in (0, None)
+    return str(err.value if not isinstance(err.value, SystemExit) else err.value.code)
+
+
 def test_generate_demos_recipe(tmp_path):
     out = run("recipes/generate_demos.py", "--suite", "metaworld", "--tasks", "coffee-pull", "--episodes", "2",
               "--out", str(tmp_path / "d"))
@@ -32,8 +79,8 @@ def tokenizer_files(mw_demos_dir, tmp_path_factory):
     files = []
     for kind in ("oat", "oatx", "quest", "faster", "bin", "fast"):
         path = out / f"{kind}.pt"
-        printed = run("recipes/train_tokenizer.py", "--tokenizer", kind, "--demos", str(mw_demos_dir),
-                      "--out", str(path), "--quick")
+        flags = ("--tokenizer", kind, "--demos", str(mw_demos_dir), "--out", str(path), "--quick")
+        printed = run("recipes/train_tokenizer.py", *flags) if kind == "oat" else here("train_tokenizer", *flags)
         assert f"{kind}: K=" in printed and path.exists()
         files.append(path)
     return files
@@ -50,12 +97,11 @@ def test_train_tokenizer_recipe_writes_loadable_files_and_logs(tokenizer_files):
 
 def test_train_tokenizer_resume(mw_demos_dir, tmp_path):
     path = tmp_path / "oat.pt"
-    run("recipes/train_tokenizer.py", "--tokenizer", "oat", "--demos", str(mw_demos_dir), "--out", str(path),
-        "--quick")
+    flags = ("--tokenizer", "oat", "--demos", str(mw_demos_dir), "--out", str(path), "--quick")
+    here("train_tokenizer", *flags)
     ckpt = path.with_name(path.name + ".ckpt")
     assert ckpt.exists()
-    run("recipes/train_tokenizer.py", "--tokenizer", "oat", "--demos", str(mw_demos_dir), "--out", str(path),
-        "--quick", "--resume")
+    here("train_tokenizer", *flags, "--resume")
 
 
 def test_benchmark_tokenizers_recipe(mw_demos_dir, tokenizer_files, tmp_path):
@@ -99,7 +145,7 @@ def test_bc_oat_quick(bc_quick_run):
         assert (out / name).exists(), name
     assert "| k | success |" in stdout
     # every stage's output exists: a rerun skips them all and reports the same evaluation
-    again = run("recipes/bc_oat.py", "--quick", "--out", str(out), "--demos-dir", str(out.parent / "demos"))
+    again = here("bc_oat", "--quick", "--out", str(out), "--demos-dir", str(out.parent / "demos"))
     assert "| k | success |" in again
     assert json.loads((out / "results.json").read_text())["success_by_prefix"] == results["success_by_prefix"]
 
@@ -116,7 +162,7 @@ def test_bc_oat_trains_the_same_whether_it_generates_or_loads_its_demos(bc_quick
 
     first, _ = bc_quick_run
     out = tmp_path / "again"
-    run("recipes/bc_oat.py", "--quick", "--out", str(out), "--demos-dir", str(first.parent / "demos"))
+    here("bc_oat", "--quick", "--out", str(out), "--demos-dir", str(first.parent / "demos"))
     a, b = (json.loads((d / "results.json").read_text()) for d in (first, out))
     assert a["tokenizer"]["val_mse_by_prefix"] == pytest.approx(b["tokenizer"]["val_mse_by_prefix"], rel=1e-4)
     pa, pb = (torch.load(d / "policy.pt", weights_only=False)["state_dict"] for d in (first, out))
@@ -156,10 +202,10 @@ def test_rl_finetune_quick(bc_quick_run, tmp_path):
         assert (out / name).exists(), name
     assert "| before |" in stdout
     # a fine-tuned policy loads; a rerun skips every stage; PPO on a prefix runs too
-    again = run("recipes/rl_finetune.py", "--checkpoint", str(run_dir), "--quick", "--out", str(out))
+    again = here("rl_finetune", "--checkpoint", str(run_dir), "--quick", "--out", str(out))
     assert "| after |" in again and json.loads((out / "results.json").read_text())["env_steps"] == results["env_steps"]
-    run("recipes/rl_finetune.py", "--checkpoint", str(run_dir), "--quick", "--algo", "ppo", "--num-tokens", "2",
-        "--out", str(tmp_path / "ppo"))
+    here("rl_finetune", "--checkpoint", str(run_dir), "--quick", "--algo", "ppo", "--num-tokens", "2",
+         "--out", str(tmp_path / "ppo"))
     assert json.loads((tmp_path / "ppo" / "results.json").read_text())["config"]["rl"]["num_tokens"] == 2
 
 
@@ -177,15 +223,12 @@ def test_the_scaling_benchmark_quick(bc_quick_run, tmp_path):
                                                (["--checkpoint", "/nonexistent"], "No such file"),
                                                (["--device", "tpu"], "not a torch device name")])
 def test_rl_finetune_rejects_bad_flags(bc_quick_run, tmp_path, flags, message):
-    args = ["--checkpoint", str(bc_quick_run[0]), "--out", str(tmp_path), *flags]
-    proc = subprocess.run([sys.executable, "recipes/rl_finetune.py", *args], cwd=ROOT, capture_output=True,
-                          text=True, timeout=120)
-    assert proc.returncode != 0 and message in proc.stderr
+    assert message in refusal("rl_finetune", "--checkpoint", str(bc_quick_run[0]), "--out", str(tmp_path), *flags)
 
 
 def test_bc_oat_quick_continuous_baseline(tmp_path):
     out = tmp_path / "none"
-    run("recipes/bc_oat.py", "--quick", "--tokenizer", "none", "--out", str(out), "--demos-dir", str(tmp_path / "d"))
+    here("bc_oat", "--quick", "--tokenizer", "none", "--out", str(out), "--demos-dir", str(tmp_path / "d"))
     results = json.loads((out / "results.json").read_text())
     assert list(results["success_by_prefix"]) == ["chunk"] and results["tokens_per_chunk"] is None
 
@@ -216,9 +259,14 @@ def test_bc_oat_quick_on_dm_control(tmp_path):
                                                 "applies to token policies"),
                                                (["--tokenizer-fields", "levels"], "--tokenizer-fields")])
 def test_bc_oat_rejects_bad_flags(tmp_path, flags, message):
-    proc = subprocess.run([sys.executable, "recipes/bc_oat.py", *flags, "--out", str(tmp_path)],
+    assert message in refusal("bc_oat", *flags, "--out", str(tmp_path))
+    assert not any(tmp_path.iterdir()), "a refused run writes nothing"
+
+
+def test_bc_oat_refuses_in_a_subprocess_too(tmp_path):
+    proc = subprocess.run([sys.executable, "recipes/bc_oat.py", "--tokenizer", "vq", "--out", str(tmp_path)],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and message in proc.stderr
+    assert proc.returncode == 1 and "--tokenizer must be one of" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_benchmark_oat_budget_recipe(mw_demos_dir, tmp_path):
@@ -262,11 +310,11 @@ def test_benchmark_precision_recipe(tmp_path):
 
 def test_benchmark_oat_objectives_recipe(tmp_path):
     out = tmp_path / "bench"
-    args = ["recipes/benchmark_oat_objectives.py", "--quick", "--seeds", "0", "1", "--tasks", "coffee-pull",
-            "--demos-root", str(tmp_path / "demos"), "--out", str(out),
-            "--variants", "reference", "default", "f1:nested_loss=full+one,lr=1e-3", "x:kind=oatx",
-            "fa:kind=faster,dim_groups=((0,1,2),(3,))"]
-    printed = run(*args)
+    flags = ["--quick", "--seeds", "0", "1", "--demos-seed", "0", "--tasks", "coffee-pull",
+             "--demos-root", str(tmp_path / "demos"), "--out", str(out),
+             "--variants", "reference", "default", "f1:nested_loss=full+one,lr=1e-3", "x:kind=oatx",
+             "fa:kind=faster,dim_groups=((0,1,2),(3,))"]
+    printed = run("recipes/benchmark_oat_objectives.py", *flags)
     summary = json.loads((out / "results.json").read_text())
     rows = {r["variant"]: r for r in summary["rows"]}
     assert list(rows) == ["reference", "default", "f1", "x", "fa"] and all(r["seeds"] == [0, 1] for r in rows.values())
@@ -275,16 +323,17 @@ def test_benchmark_oat_objectives_recipe(tmp_path):
     runs = {(r["variant"], r["seed"]): r for r in summary["runs"]}
     assert runs["f1", 0]["model"]["nested_loss"] == "full+one" and runs["f1", 0]["train"]["lr"] == 1e-3
     assert runs["x", 1]["kind"] == "oatx" and len(runs["x", 1]["position_entropy"]) == 8
+    assert {r["demos_seed"] for r in summary["runs"]} == {0} and [p.name for p in (tmp_path / "demos").iterdir()] == [
+        "metaworld-coffee-pull-2-seed0"], "both seeds train on seed 0's demos"
+    assert runs["x", 0]["val_mse_by_prefix"] != runs["x", 1]["val_mse_by_prefix"], "the seeds still differ"
     assert summary["machine"]["cpu"] and "| f1 | 2 |" in printed and (out / "results.md").exists()
     # every (variant, seed) is kept: a rerun trains nothing and gives the same table
-    again = run(*args)
+    again = here("benchmark_oat_objectives", *flags)
     assert json.loads((out / "results.json").read_text())["runs"] == summary["runs"] and "| f1 | 2 |" in again
 
 
 def test_benchmark_oat_objectives_rejects_bad_variants(tmp_path):
-    proc = subprocess.run([sys.executable, "recipes/benchmark_oat_objectives.py", "--variants", "a:lr", "--out",
-                           str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and "is not field=value" in proc.stderr
+    assert "is not field=value" in refusal("benchmark_oat_objectives", "--variants", "a:lr", "--out", str(tmp_path))
 
 
 def test_benchmark_bc_quick_end_to_end(tmp_path):
@@ -304,8 +353,7 @@ def test_benchmark_bc_quick_end_to_end(tmp_path):
         results["config"]["seed"] = 1
         (out / f"{method}-seed1").mkdir()
         (out / f"{method}-seed1" / "results.json").write_text(json.dumps(results))
-    args = (*common, "--seeds", "0", "1", "--docs", str(docs))
-    printed = run(*args)
+    printed = here("benchmark_bc", *common[1:], "--seeds", "0", "1", "--docs", str(docs))
     assert "bc_oat.py --tokenizer" not in printed, "finished runs are skipped"
     summary = json.loads((docs.with_suffix(".json")).read_text())
     table = summary["table"]
@@ -318,33 +366,25 @@ def test_benchmark_bc_quick_end_to_end(tmp_path):
             assert s["low"] <= s["mean"] <= s["high"] and s["seeds"] == 2 and s["episodes"] == 8
     assert table["oat"]["by_k"]["8"]["val_mse"]["n"] == 2 and table["none"]["by_k"]["chunk"]["val_mse"] is None
     assert "| none@wall | chunk |" in printed and docs.with_suffix(".png").exists() and (out / "results.md").exists()
-    partial = run("recipes/benchmark_bc.py", "--quick", "--aggregate-only", "--tokenizers", "oat", "oatx", "--seeds",
+    partial = here("benchmark_bc", "--quick", "--aggregate-only", "--tokenizers", "oat", "oatx", "--seeds",
                   "0", "1", "2", "--out", str(out), "--demos-root", demos)
     summary = json.loads((out / "results.json").read_text())  # runs nothing; oatx has no finished run
     assert list(summary["table"]) == ["oat"] and summary["table"]["oat"]["seeds"] == [0, 1] and "== " not in partial
 
 
 def test_benchmark_bc_rejects_unknown_methods(tmp_path):
-    proc = subprocess.run([sys.executable, "recipes/benchmark_bc.py", "--tokenizers", "oat", "vq", "--out",
-                           str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and "unknown --tokenizers ['vq']" in proc.stderr
+    assert "unknown --tokenizers ['vq']" in refusal("benchmark_bc", "--tokenizers", "oat", "vq", "--out", str(tmp_path))
 
 
 def test_benchmark_bc_block_methods_run_after_their_plain_run(tmp_path):
-    sys.path.insert(0, str(ROOT / "recipes"))
-    try:
-        import benchmark_bc
-    finally:
-        sys.path.pop(0)
+    benchmark_bc = recipe("benchmark_bc")
     assert benchmark_bc.split_method("oat@b4") == ("oat", 4) and benchmark_bc.split_method("none@wall") == (
         "none@wall", 1)
     assert benchmark_bc.ordered(["oat@b4", "oatx", "oat@b2"]) == ["oat", "oat@b2", "oat@b4", "oatx"]
     for bad in ("oat@4", "oat@b0", "none@b2"):
         with pytest.raises(ValueError, match="KIND@bN"):
             benchmark_bc.split_method(bad)
-    proc = subprocess.run([sys.executable, "recipes/benchmark_bc.py", "--tokenizers", "oat@x", "--out",
-                           str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and "KIND@bN" in proc.stderr
+    assert "KIND@bN" in refusal("benchmark_bc", "--tokenizers", "oat@x", "--out", str(tmp_path))
 
 
 def test_benchmark_depth_quick(bc_quick_run, tmp_path):
@@ -358,18 +398,16 @@ def test_benchmark_depth_quick(bc_quick_run, tmp_path):
     for row in table["configs"].values():
         assert 0 <= row["success"]["mean"] <= 1 and row["latency_ms"] > 0 and 1 <= row["mean_tokens"] <= 8
     assert (out / "frontier.png").exists() and (out / "depth_by_task.png").exists() and "| k8 |" in printed
-    again = run("recipes/benchmark_depth.py", "--quick", "--runs", str(run_dir), "--out", str(out))
+    again = here("benchmark_depth", "--quick", "--runs", str(run_dir), "--out", str(out))
     assert "confidence0.9: success" not in again, "every evaluation was cached"
 
 
 def test_export_import_then_train_on_imported_demos(tmp_path):
-    run("recipes/generate_demos.py", "--suite", "dm_control", "--tasks", "point_mass-easy", "--episodes", "2",
-        "--out", str(tmp_path / "gen"), "--export", "robomimic")
+    here("generate_demos", "--suite", "dm_control", "--tasks", "point_mass-easy", "--episodes", "2",
+         "--out", str(tmp_path / "gen"), "--export", "robomimic")
     printed = run("recipes/import_demos.py", "--in", str(tmp_path / "gen.hdf5"), "--out", str(tmp_path / "imported"))
     assert "of dm_control point_mass-easy" in printed
-    run("recipes/bc_oat.py", "--quick", "--suite", "dm_control", "--tasks", "point_mass-easy", "--out",
-        str(tmp_path / "run"), "--demos-dir", str(tmp_path / "imported"), "--prefixes", "8")
+    here("bc_oat", "--quick", "--suite", "dm_control", "--tasks", "point_mass-easy", "--out",
+         str(tmp_path / "run"), "--demos-dir", str(tmp_path / "imported"), "--prefixes", "8")
     assert (tmp_path / "run" / "results.json").exists()
-    proc = subprocess.run([sys.executable, "recipes/import_demos.py", "--in", str(tmp_path / "gen"), "--out",
-                           str(tmp_path / "x")], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and "import_demos:" in proc.stderr
+    assert "import_demos:" in refusal("import_demos", "--in", str(tmp_path / "gen"), "--out", str(tmp_path / "x"))

@@ -20,13 +20,9 @@ import os
 import platform
 from pathlib import Path
 
-import matplotlib
 import torch
 
 from torchrl_oat.device import native_bf16
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 
 
 def write_json(path: str | os.PathLike, obj) -> None:
@@ -53,12 +49,25 @@ def machine() -> dict:
             "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads()}
 
 
+def subplots(*args, **kwargs):
+    """``matplotlib.pyplot.subplots`` on the file-only Agg backend, imported on first use (pyplot costs ~1 s
+    of every process's start otherwise, plotting or not)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt.subplots(*args, **kwargs)
+
+
 def save_figure(fig, path: str | os.PathLike) -> None:
     """Lay out ``fig`` and write it to ``path`` atomically (a temp file, then a rename); closes it."""
     fig.tight_layout()
     path = Path(path)
     tmp = path.with_name(path.stem + ".tmp" + path.suffix)
     fig.savefig(tmp, dpi=120)
+    import matplotlib.pyplot as plt  # already imported: the figure came from it
+
     plt.close(fig)
     os.replace(tmp, path)
 
@@ -88,7 +97,7 @@ def results_table(results: dict) -> str:
 def plot_success_latency(results: dict, path: str | os.PathLike) -> None:
     """Success rate and decision latency (batch 1) versus the prefix length ``k``, side by side."""
     names = list(results["success_by_prefix"])
-    fig, (left, right) = plt.subplots(1, 2, figsize=(8, 3.2))
+    fig, (left, right) = subplots(1, 2, figsize=(8, 3.2))
     left.plot(names, [results["success_by_prefix"][k] for k in names], "o-")
     expert = expert_mean(results)
     if expert is not None:
@@ -125,7 +134,7 @@ def rl_table(results: dict) -> str:
 def plot_rl_curve(results: dict, path: str | os.PathLike) -> None:
     """Success versus env steps during fine-tuning: the fixed evaluation episodes (points) and the training
     rollouts (a moving average over iterations)."""
-    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    fig, ax = subplots(figsize=(5.5, 3.4))
     train = results["train_curve"]
     if train:
         window = max(1, len(train) // 10)
