@@ -5,10 +5,10 @@
         --out runs/bench/oat_objectives
 
 A variant is ``name:field=value,...`` over the default OAT tokenizer: fields of :class:`TrainConfig` (``lr``,
-``steps``...) set the training, any other field the tokenizer (``nested_loss=full+one``, ``width=96``,
-``kind=oatx``...); ``reference`` is the OAT reference's objective and ``default`` the package default. Every
-variant gets the wall time of the first one's ``steps``: its per-step cost is timed first and its step count
-scaled to match (the cosine schedule spans the scaled count). Seeds run in turn (each on its own demos,
+``steps``...) and ``batch_size`` set the training, any other field the tokenizer (``nested_loss=full+one``,
+``width=96``, ``kind=oatx``...); ``reference`` is the OAT reference's objective and ``default`` the package
+default. Every variant gets the wall time of the first one's ``steps``: its per-step cost is timed first and its
+step count scaled to match (the cosine schedule spans the scaled count). Seeds run in turn (each on its own demos,
 generated if missing; ``--demos-seed`` puts every seed on one seed's demos), each (variant, seed) result is
 written atomically and skipped when present, and the table — validation MSE by prefix (whole chunk and the
 executed part), per-register entropy, steps per minute, wall time, the spread of the k = 8 MSE over seeds — goes
@@ -38,13 +38,14 @@ from torchrl_oat.tokenizers.oat import OAT_REFERENCE
 from torchrl_oat.training import TrainConfig
 from torchrl_oat.windows import DemoWindows
 
-TRAIN_FIELDS = {f.name for f in fields(TrainConfig)}
+TRAIN_FIELDS = {f.name for f in fields(TrainConfig)} | {"batch_size"}
 
 
 @dataclass
 class Args:
     variants: list[str] = field(default_factory=lambda: ["reference", "default"])
-    """``name:field=value,...`` (or the presets ``reference``, ``default``); the first sets the wall budget."""
+    """``name:field=value,...`` (or the presets ``reference``, ``default``); the first sets the wall budget.
+    ``batch_size`` (chunks per step) counts as a training field."""
     seeds: list[int] = field(default_factory=lambda: [0, 1])
     """Seeds: each draws its own demos, split, initialisation and batches."""
     demos_seed: int | None = None
@@ -78,12 +79,17 @@ def parse_variant(spec: str) -> tuple[str, dict, dict]:
     return name, model, train
 
 
-def run_one(name: str, model: dict, train: dict, windows: DemoWindows, steps: int, args: Args) -> dict:
+def run_one(name: str, model: dict, train: dict, windows: DemoWindows, steps: int, args: Args, path: Path) -> dict:
+    """Train one variant; its weights go beside its result (``path`` with ``.pt``), for evaluating it later on
+    another seed's validation set."""
     kind = model.pop("kind", "oat")
+    train = dict(train)
+    batch = train.pop("batch_size", BATCH_SIZE)
     start = time.perf_counter()
     tok = train_tokenizer(kind, windows, cfg=train_config(kind, **{**train, "steps": steps, "progress": False}),
-                          **model)
+                          batch_size=batch, **model)
     wall = time.perf_counter() - start
+    tok.save(path.with_suffix(".pt"))
     x = tok.normalizer.normalize(windows.val[keys.ACTION_CHUNK_KEY])
     return {"variant": name, "kind": kind, "model": model, "train": train, "steps": steps, "wall_s": wall,
             "steps_per_min": 60 * steps / wall, "val_mse_by_prefix": metrics.mse_by_prefix(tok, x),
@@ -97,18 +103,19 @@ def step_costs(specs: list[tuple[str, dict, dict]], windows: DemoWindows, rounds
     machine inflate each other's wall time unevenly (a wall-clock probe gave one variant 2,732 and 3,307 steps
     on two seeds)."""
     norm = ActionNormalizer.fit(windows.train_actions)
-    x = norm.normalize(windows.train[keys.ACTION_CHUNK_KEY][:BATCH_SIZE])
-    probes = {}
-    for name, model, _ in specs:
+    probes, batches = {}, {}
+    for name, model, train in specs:
         kind = model.get("kind", "oat")
         fields = suite_fields(kind, windows.suite) | {k: v for k, v in model.items() if k != "kind"}
         probes[name] = build_tokenizer(kind, norm, windows.horizon, **fields)
+        batches[name] = train.get("batch_size", BATCH_SIZE)
+    x = norm.normalize(windows.train[keys.ACTION_CHUNK_KEY][:max(batches.values())])
     times = {name: [] for name in probes}
     for _ in range(rounds):
         for name, probe in probes.items():
-            rate = metrics.train_throughput(probe, x, bf16=use_bf16(None, x.device), batch=BATCH_SIZE, steps=20,
+            rate = metrics.train_throughput(probe, x, bf16=use_bf16(None, x.device), batch=batches[name], steps=20,
                                             clock=time.process_time)
-            times[name].append(BATCH_SIZE / rate)
+            times[name].append(batches[name] / rate)
     return {name: statistics.median(t) for name, t in times.items()}
 
 
@@ -177,11 +184,12 @@ def main(args: Args) -> dict:
                 continue
             # the wall budget: the first variant's steps at its step cost; the others scale to the same time
             first_name, first_model, first_train = specs[0]
-            first_steps = train_config(first_model.get("kind", "oat"), **first_train).steps
+            first_cfg = {k: v for k, v in first_train.items() if k != "batch_size"}
+            first_steps = train_config(first_model.get("kind", "oat"), **first_cfg).steps
             steps = max(1, round(first_steps * cost[first_name] / cost[name]))
             torch.manual_seed(seed)
             result = {"seed": seed, "demos_seed": data_seed, "step_seconds_probe": cost[name],
-                      **run_one(name, dict(model), train, windows, steps, args)}
+                      **run_one(name, dict(model), train, windows, steps, args, path)}
             report.write_json(path, result)
             logging.info("%s seed %d: %d steps in %.0f s, MSE by prefix %s", name, seed, steps, result["wall_s"],
                          {k: round(v, 4) for k, v in result["val_mse_by_prefix"].items()})

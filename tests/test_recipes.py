@@ -309,10 +309,12 @@ def test_benchmark_precision_recipe(tmp_path):
 
 
 def test_benchmark_oat_objectives_recipe(tmp_path):
+    from torchrl_oat.tokenizers import load_tokenizer
+
     out = tmp_path / "bench"
     flags = ["--quick", "--seeds", "0", "1", "--demos-seed", "0", "--tasks", "coffee-pull",
              "--demos-root", str(tmp_path / "demos"), "--out", str(out),
-             "--variants", "reference", "default", "f1:nested_loss=full+one,lr=1e-3", "x:kind=oatx",
+             "--variants", "reference", "default", "f1:nested_loss=full+one,lr=1e-3,batch_size=16", "x:kind=oatx",
              "fa:kind=faster,dim_groups=((0,1,2),(3,))"]
     printed = run("recipes/benchmark_oat_objectives.py", *flags)
     summary = json.loads((out / "results.json").read_text())
@@ -322,10 +324,12 @@ def test_benchmark_oat_objectives_recipe(tmp_path):
     assert set(rows["fa"]["mse"]) == {"4", "8"}, "FASTER reports its whole levels"
     runs = {(r["variant"], r["seed"]): r for r in summary["runs"]}
     assert runs["f1", 0]["model"]["nested_loss"] == "full+one" and runs["f1", 0]["train"]["lr"] == 1e-3
+    assert runs["f1", 0]["train"]["batch_size"] == 16 and "batch_size" not in runs["f1", 0]["model"]
     assert runs["x", 1]["kind"] == "oatx" and len(runs["x", 1]["position_entropy"]) == 8
     assert {r["demos_seed"] for r in summary["runs"]} == {0} and [p.name for p in (tmp_path / "demos").iterdir()] == [
         "metaworld-coffee-pull-2-seed0"], "both seeds train on seed 0's demos"
     assert runs["x", 0]["val_mse_by_prefix"] != runs["x", 1]["val_mse_by_prefix"], "the seeds still differ"
+    assert load_tokenizer(out / "f1-seed1-demos0.pt").config["nested_loss"] == "full+one"
     assert summary["machine"]["cpu"] and "| f1 | 2 |" in printed and (out / "results.md").exists()
     # every (variant, seed) is kept: a rerun trains nothing and gives the same table
     again = here("benchmark_oat_objectives", *flags)
