@@ -91,8 +91,8 @@ def run_one(name: str, model: dict, train: dict, windows: DemoWindows, steps: in
     wall = time.perf_counter() - start
     tok.save(path.with_suffix(".pt"))
     x = tok.normalizer.normalize(windows.val[keys.ACTION_CHUNK_KEY])
-    return {"variant": name, "kind": kind, "model": model, "train": train, "steps": steps, "wall_s": wall,
-            "steps_per_min": 60 * steps / wall, "val_mse_by_prefix": metrics.mse_by_prefix(tok, x),
+    return {"variant": name, "kind": kind, "model": model, "train": {**train, "batch_size": batch}, "steps": steps,
+            "wall_s": wall, "steps_per_min": 60 * steps / wall, "val_mse_by_prefix": metrics.mse_by_prefix(tok, x),
             "val_mse_executed_by_prefix": metrics.mse_by_prefix(tok, x, steps=args.num_exec),
             "position_entropy": metrics.position_entropy(tok, x)}
 
