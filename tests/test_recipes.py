@@ -57,11 +57,8 @@ def refusal(name: str, *flags: str) -> str:
     """What the recipe says when it refuses ``flags``, run in this process: the checks come before any work, and
     a subprocess per bad flag costs its ~8 s of imports (``test_bc_oat_refuses_in_a_subprocess_too`` checks
     that the command line's exit status and stderr carry the same message)."""
-    import tyro
-
-    module = recipe(name)
     with pytest.raises((SystemExit, ValueError, FileNotFoundError)) as err:
-        module.main(tyro.cli(module.Args, args=list(flags)))
+        here(name, *flags)
     assert not isinstance(err.value, SystemExit) or err.value.code not in (0, None)
     return str(err.value if not isinstance(err.value, SystemExit) else err.value.code)
 
