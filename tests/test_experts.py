@@ -29,7 +29,7 @@ def test_robosuite_waypoint_expert_succeeds(task):
 
 
 @pytest.mark.parametrize(("task", "max_steps"), [("point_mass-easy", 300), ("reacher-easy", 100),
-                                                 ("cartpole-balance", 520)])
+                                                 ("cartpole-balance", 520), ("cartpole-swingup", 720)])
 def test_dm_control_lqr_expert_succeeds(task, max_steps):
     assert _success_rate("dm_control", task, 3, max_steps) == 1.0
 

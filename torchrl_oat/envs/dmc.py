@@ -53,7 +53,8 @@ class RewardHold:
 
 
 SCRIPTED = ("point_mass-easy", "reacher-easy", "cartpole-balance")
-"""The tasks with a scripted expert (task set ``"scripted"``)."""
+"""The task set ``"scripted"`` (``cartpole-swingup`` has an expert too, but its 1,000-step episodes would
+outweigh the others' windows: train on it by name)."""
 SUCCESS = {
     # inside the 1.5 cm target with small control (the reward is near_target x (4 + small_control) / 5)
     "point_mass-easy": RewardHold(0.9, 10),
@@ -61,6 +62,8 @@ SUCCESS = {
     "reacher-easy": RewardHold(0.9, 10),
     # upright, centred and still (the reward's four factors) for 5 s of the 10 s episode
     "cartpole-balance": RewardHold(0.8, 500),
+    # swung up from hanging down, then upright, centred and still for 5 s of the 10 s episode
+    "cartpole-swingup": RewardHold(0.8, 500),
 }
 """The success criterion of each task with a scripted expert."""
 DEFAULT_SUCCESS = RewardHold(0.9, 10)

@@ -8,7 +8,10 @@ equation (``scipy.linalg.solve_discrete_are``) and drives the state to the goal 
 - ``point_mass-easy``: the goal is the mass at the target, at rest;
 - ``reacher-easy``: the goal is the joint configuration that puts the finger on the target (two-link inverse
   kinematics, the elbow branch nearest the start), at rest; the gain is recomputed at each episode's goal;
-- ``cartpole-balance``: the goal is the pole upright, the cart centred, at rest.
+- ``cartpole-balance``: the goal is the pole upright, the cart centred, at rest;
+- ``cartpole-swingup``: the pole starts hanging down; an energy-pumping swing-up (push the cart against the
+  pole's swing until its energy is that of the upright pole at rest, the cart pulled back to the centre)
+  hands over to the balance LQR once the pole is within :attr:`CartpoleSwingupExpert.catch` of upright.
 """
 
 from __future__ import annotations
@@ -142,7 +145,40 @@ class CartpoleExpert(LQRExpert):
         return np.zeros(self.physics.model.nq)
 
 
-EXPERTS = {"point_mass-easy": PointMassExpert, "reacher-easy": ReacherExpert, "cartpole-balance": CartpoleExpert}
+class CartpoleSwingupExpert(CartpoleExpert):
+    """``cartpole-swingup``: energy pumping from hanging down, then the balance LQR near upright.
+
+    Far from upright the force is ``gain * E * sign(w cos a) - centre * (x, v)``, saturated: ``E`` is the
+    pole's energy relative to upright at rest (``I w^2 / 2 + m g l (cos a - 1)``, with the pole's mass, centre
+    of mass and inertia about the hinge read from the model), negative while it hangs, so each push adds
+    energy until ``E = 0``; the centring term keeps the cart inside its rail.
+    """
+
+    catch = 0.4
+    """Angle from upright (rad) inside which the balance LQR takes over."""
+    energy_gain, centre = 5.0, (0.3, 0.3)
+
+    def __init__(self, env: TaskEnv):
+        super().__init__(env)
+        model = self.physics.model
+        pole = int(model.jnt_bodyid[1])  # the body the hinge (joint 1, after the slider) moves
+        self.mass, self.arm = float(model.body_mass[pole]), float(np.linalg.norm(model.body_ipos[pole]))
+        self.inertia = float(model.body_inertia[pole][0]) + self.mass * self.arm**2  # about the hinge
+        self.gravity = float(-model.opt.gravity[2])
+
+    def act(self) -> np.ndarray:
+        (x, angle), (v, w) = self.physics.data.qpos, self.physics.data.qvel
+        if np.cos(angle) > np.cos(self.catch):
+            return super().act()
+        energy = 0.5 * self.inertia * w * w + self.mass * self.gravity * self.arm * (np.cos(angle) - 1.0)
+        u = self.energy_gain * energy * np.sign(w * np.cos(angle)) - self.centre[0] * x - self.centre[1] * v
+        out = np.zeros(self.action_size)
+        out[0] = np.clip(u, -1.0, 1.0)
+        return out
+
+
+EXPERTS = {"point_mass-easy": PointMassExpert, "reacher-easy": ReacherExpert, "cartpole-balance": CartpoleExpert,
+           "cartpole-swingup": CartpoleSwingupExpert}
 
 
 def make_dmc_expert(env: TaskEnv) -> LQRExpert:
