@@ -34,6 +34,8 @@ from torchrl_oat.demos import generate_demos, load_demos, package_versions
 from torchrl_oat.device import module_device, use_bf16
 from torchrl_oat.envs import QUICK_MAX_STEPS
 from torchrl_oat.evaluation import evaluate_agent, latency_by_prefix
+from torchrl_oat.normalize import ActionNormalizer
+from torchrl_oat.open_loop import open_loop_error
 from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.tokenizer_training import quick_fields, train_config, train_tokenizer
 from torchrl_oat.tokenizers import load_tokenizer
@@ -215,6 +217,7 @@ def main(args: Args) -> dict:
 
     # 4. closed-loop evaluation per prefix length, and latency at batch 1
     prefixes = (metrics.prefix_lengths_for(tok, args.prefixes) if tok is not None else []) or [None]
+    exploration = ExplorationType.DETERMINISTIC if args.greedy else ExplorationType.RANDOM
     evals = {}
     for k in prefixes:
         name = str(k or (tok.num_tokens if tok is not None else "chunk"))
@@ -224,13 +227,17 @@ def main(args: Args) -> dict:
         else:
             evals[name] = evaluate_agent(
                 agent, prefix=k, episodes_per_task=args.eval_episodes, num_envs=args.num_envs, seed=args.seed,
-                max_steps=args.max_steps,
-                exploration=ExplorationType.DETERMINISTIC if args.greedy else ExplorationType.RANDOM,
-                collector=args.collector, workers=args.workers, parallel=not args.quick)  # quick: no env processes
+                max_steps=args.max_steps, exploration=exploration, collector=args.collector, workers=args.workers,
+                parallel=not args.quick)  # quick: no env processes
             report.write_json(path, evals[name])
         logger.log_scalar("eval/success", evals[name]["success"], step=int(k or 0))
         print(f"k={name}: success {evals[name]['success']:.3f} "
               f"({', '.join(f'{t} {s:.2f}' for t, s in evals[name]['success_by_task'].items())})")
+    # open loop: the agent's chunks against the expert's on the validation windows (seconds, no simulator)
+    units = ActionNormalizer.fit(windows.train_actions)
+    open_loop = {name: open_loop_error(agent, windows.val, normalizer=units, prefix=k, exploration=exploration,
+                                       seed=args.seed)
+                 for name, k in zip(evals, prefixes, strict=True)} if windows.val.shape[0] else {}
     obs = windows.val[:1].select(keys.OBS_HISTORY, keys.TASK)
     torch.set_num_threads(1)  # batch-1 decisions are op-overhead bound: one thread is fastest here
     latency = latency_by_prefix({name: (agent, k) for name, k in zip(evals, prefixes, strict=True)}, obs,
@@ -241,6 +248,7 @@ def main(args: Args) -> dict:
         "success_by_prefix_by_task": {k: e["success_by_task"] for k, e in evals.items()},
         "episodes_by_prefix": {k: e["episodes"] for k, e in evals.items()},
         "latency_ms_by_prefix": latency,
+        "open_loop_by_prefix": open_loop,
         "expert_success": meta["expert_success"],
         "tokens_per_chunk": tok_summary["tokens_per_chunk"] if tok is not None else None,
         "decode_failures": {k: e["decode_failures"] for k, e in evals.items()},

@@ -138,6 +138,9 @@ def test_bc_oat_quick(bc_quick_run):
     assert results["tokens_per_chunk"] == 8 and results["wall_s"] > 0 and results["eval_env_steps"] > 0
     assert results["config"]["tokenizer"] == "oat" and "torch" in results["versions"]
     assert set(results["tokenizer"]["val_mse_by_prefix"]) == {"1", "2", "4", "8"}
+    for k, err in results["open_loop_by_prefix"].items():  # the validation windows, without the simulator
+        assert len(err["id_agreement"]) == int(k) and err["executed_mse"] > 0 and err["code_executed_mse"] > 0
+    assert set(results["open_loop_by_prefix"]) == {"1", "2", "4", "8"}
     for name in ("tokenizer.pt", "policy.pt", "agent.pt", "success_latency.png", "results.md", "eval/k8.json"):
         assert (out / name).exists(), name
     assert "| k | success |" in stdout
@@ -228,6 +231,7 @@ def test_bc_oat_quick_continuous_baseline(tmp_path):
     here("bc_oat", "--quick", "--tokenizer", "none", "--out", str(out), "--demos-dir", str(tmp_path / "d"))
     results = json.loads((out / "results.json").read_text())
     assert list(results["success_by_prefix"]) == ["chunk"] and results["tokens_per_chunk"] is None
+    assert set(results["open_loop_by_prefix"]["chunk"]) == {"executed_mse", "chunk_mse", "windows"}
 
 
 def test_bc_oat_quick_on_robosuite_stack(tmp_path):

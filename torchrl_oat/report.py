@@ -3,12 +3,12 @@
 Examples:
     >>> results = {"success_by_prefix": {"1": 0.2, "8": 0.6}, "latency_ms_by_prefix": {"1": 1.0, "8": 3.0},
     ...            "success_by_prefix_by_task": {"1": {"a": 0.2}, "8": {"a": 0.6}}, "expert_success": {"a": 0.8},
-    ...            "episodes_by_prefix": {"1": 100, "8": 100}}
+    ...            "episodes_by_prefix": {"1": 100, "8": 100}, "open_loop_by_prefix": {"8": {"executed_mse": 0.01}}}
     >>> print(results_table(results))
-    | k | success | ± s.e. | of expert | a | latency ms |
-    |---|---|---|---|---|---|
-    | 1 | 0.200 | 0.040 | 0.25 | 0.20 | 1.00 |
-    | 8 | 0.600 | 0.049 | 0.75 | 0.60 | 3.00 |
+    | k | success | ± s.e. | of expert | a | latency ms | open-loop MSE |
+    |---|---|---|---|---|---|---|
+    | 1 | 0.200 | 0.040 | 0.25 | 0.20 | 1.00 | – |
+    | 8 | 0.600 | 0.049 | 0.75 | 0.60 | 3.00 | 0.0100 |
     <BLANKLINE>
 """
 
@@ -80,17 +80,20 @@ def expert_mean(results: dict) -> float | None:
 
 def results_table(results: dict) -> str:
     """One markdown row per evaluated ``k``: mean success with its binomial standard error, its share of the
-    experts' mean (– when unknown), per task, latency."""
+    experts' mean (– when unknown), per task, latency, and the open-loop MSE of the executed actions (–
+    when not measured)."""
     expert = expert_mean(results)
     tasks = list(next(iter(results["success_by_prefix_by_task"].values())))
-    lines = ["| k | success | ± s.e. | of expert | " + " | ".join(tasks) + " | latency ms |",
-             "|---" * (len(tasks) + 5) + "|"]
+    lines = ["| k | success | ± s.e. | of expert | " + " | ".join(tasks) + " | latency ms | open-loop MSE |",
+             "|---" * (len(tasks) + 6) + "|"]
+    open_loop = results.get("open_loop_by_prefix") or {}
     for k, success in results["success_by_prefix"].items():
         per_task = " | ".join(f"{results['success_by_prefix_by_task'][k][t]:.2f}" for t in tasks)
         se = math.sqrt(success * (1 - success) / results["episodes_by_prefix"][k])
         share = f"{success / expert:.2f}" if expert else "–"
+        executed = f"{open_loop[k]['executed_mse']:.4f}" if k in open_loop else "–"
         lines.append(f"| {k} | {success:.3f} | {se:.3f} | {share} | {per_task} | "
-                     f"{results['latency_ms_by_prefix'][k]:.2f} |")
+                     f"{results['latency_ms_by_prefix'][k]:.2f} | {executed} |")
     return "\n".join(lines) + "\n"
 
 

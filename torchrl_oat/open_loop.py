@@ -1,0 +1,108 @@
+"""Open-loop action error: how far an agent's chunks lie from the demonstrator's on held-out demo windows.
+
+Closed-loop success needs the simulator (minutes per prefix length); the open-loop error needs only the
+validation windows (seconds). For every window the agent decides from the demo's own observation history as
+it would in an env (the given prefix, sampling under TorchRL's exploration type), and its chunk is compared
+with the chunk the expert executed next. For a :class:`~torchrl_oat.agent.TokenAgent` the error splits into
+what the code loses (the tokenizer's reconstruction of the demo chunk from its own first ``k`` ids: the floor
+any policy of these ids meets) and what the policy's choice of ids adds, and the ids are compared position by
+position with the demo's.
+
+All errors are mean squared errors in normalised action units (each dimension's train range mapped to
+[-1, 1]), over the first ``num_exec`` steps (``executed_*``: what the env runs) or the whole chunk.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl_oat import keys
+    >>> from torchrl_oat.agent import TokenAgent
+    >>> from torchrl_oat.normalize import ActionNormalizer
+    >>> from torchrl_oat.policy import TokenPolicy
+    >>> from torchrl_oat.tokenizers import BinTokenizer
+    >>> tok = BinTokenizer(ActionNormalizer(-torch.ones(4), torch.ones(4)), horizon=32)
+    >>> policy = TokenPolicy(obs_dim=39, num_tasks=1, vocab_size=tok.vocab_size, num_tokens=tok.num_tokens,
+    ...                      width=16, depth=1)
+    >>> agent = TokenAgent(tok, policy, suite="metaworld", tasks=["coffee-pull-v3"], num_exec=8)
+    >>> windows = TensorDict({keys.OBS_HISTORY: torch.randn(5, 2, 39), keys.TASK: torch.ones(5, 1),
+    ...                       keys.ACTION_CHUNK_KEY: torch.rand(5, 32, 4) * 2 - 1}, [5])
+    >>> err = open_loop_error(agent, windows, normalizer=tok.normalizer)
+    >>> err["windows"], len(err["id_agreement"]), err["code_executed_mse"] < 1e-4
+    (5, 128, True)
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_oat import keys
+from torchrl_oat.device import module_device
+from torchrl_oat.normalize import ActionNormalizer
+from torchrl_oat.transforms import OATTokenize
+
+
+def open_loop_error(agent, windows: TensorDictBase, *, normalizer: ActionNormalizer, prefix: int | None = None,
+                    exploration: ExplorationType = ExplorationType.RANDOM, seed: int = 0,
+                    batch: int = 1024) -> dict:
+    """The agent's open-loop error on demo ``windows``.
+
+    Args:
+        agent: a :class:`~torchrl_oat.agent.TokenAgent` or :class:`~torchrl_oat.agent.ChunkAgent`.
+        windows: demo windows ``[N]`` with ``observation_history [N, To, O]``, ``task [N, T]`` and the expert's
+            chunk ``("vla_action", "chunk") [N, H, D]`` (e.g. ``DemoWindows.val``).
+        normalizer: the units errors are measured in (fit it on the train actions, the same for every agent
+            compared).
+        prefix: ``k``, the ids a decision uses (``None``: all ``K``; must be ``None`` for a ``ChunkAgent``).
+        exploration: ``RANDOM`` samples as evaluation does; ``DETERMINISTIC`` takes the argmax.
+        seed: seeds the sampling (the global RNG is restored afterwards).
+        batch: windows decided together.
+
+    Returns:
+        ``executed_mse`` / ``chunk_mse``: the agent's chunk against the expert's; for a token agent also
+        ``code_executed_mse`` / ``code_chunk_mse`` (the demo chunk through the tokenizer at ``k``),
+        ``choice_executed_mse`` (the agent's chunk against that reconstruction: the policy's share),
+        ``id_agreement [k]`` (share of windows whose i-th id is the demo's) and ``prefix_agreement [k]``
+        (share whose first i + 1 ids all are); and ``windows``.
+    """
+    agent.check_prefix(prefix)
+    if windows.shape[0] == 0:
+        raise ValueError("open_loop_error needs at least one window")
+    missing = [k for k in (keys.OBS_HISTORY, keys.TASK, keys.ACTION_CHUNK_KEY) if k not in windows.keys(True)]
+    if missing:
+        raise ValueError(f"the windows lack {missing}")
+    actor, device, steps = agent.actor(prefix=prefix), module_device(agent.policy), agent.num_exec
+    tok = agent.tokenizer
+    tokenize = OATTokenize(tok) if tok is not None else None
+    sums: dict[str, torch.Tensor] = {}
+
+    def add(name: str, value: torch.Tensor) -> None:
+        sums[name] = sums.get(name, 0) + value.double().sum(0)
+
+    with torch.random.fork_rng(devices=[]), set_exploration_type(exploration), torch.inference_mode():
+        torch.manual_seed(seed)
+        for part in windows.split(batch):
+            target = normalizer.normalize(part.get(keys.ACTION_CHUNK_KEY))  # [b, H, D]
+            decision = actor(part.select(keys.OBS_HISTORY, keys.TASK).to(device))
+            chunk = normalizer.normalize(agent.chunk(decision).float().cpu())
+            err = (chunk - target) ** 2  # [b, H, D]
+            add("executed_mse", err[:, :steps].mean((1, 2)))
+            add("chunk_mse", err.mean((1, 2)))
+            if tok is None:
+                continue
+            ids = decision.get(keys.ACTION_TOKENS_KEY).cpu()  # [b, k]
+            demo_ids = tokenize(part.select(keys.ACTION_CHUNK_KEY).to(module_device(tok))).get(
+                keys.ACTION_TOKENS_KEY).cpu()[:, : ids.shape[-1]]
+            code = normalizer.normalize(tok.decode(demo_ids.to(module_device(tok))).float().cpu())
+            add("code_executed_mse", ((code - target) ** 2)[:, :steps].mean((1, 2)))
+            add("code_chunk_mse", ((code - target) ** 2).mean((1, 2)))
+            add("choice_executed_mse", ((chunk - code) ** 2)[:, :steps].mean((1, 2)))
+            same = ids == demo_ids  # [b, k]
+            add("id_agreement", same)
+            add("prefix_agreement", same.cumprod(-1))
+    n = windows.shape[0]
+    out = {name: (total / n).tolist() for name, total in sums.items()}
+    return {**out, "windows": n}
+
+
+__all__ = ["open_loop_error"]
