@@ -14,8 +14,9 @@ tokenizer of the same seed's ``KIND`` run (copied, so that only the decoding dif
 
 The aggregate — success per k with the mean over seeds and a 95% two-level bootstrap interval (seeds, then
 episodes), the seeds' standard deviation, the share of the expert, per-task means, tokenizer MSE by prefix
-(mean and t-interval over seeds), batch-1 latency, training seconds — goes to ``<out>/results.{json,md}`` and
-``<out>/success_by_k.png`` (and to ``--docs`` when given), with the command, the machine and the date.
+(mean and t-interval over seeds), the open-loop MSE of the executed actions on the validation windows, batch-1
+latency, training seconds — goes to ``<out>/results.{json,md}`` and ``<out>/success_by_k.png`` (and to
+``--docs`` when given), with the command, the machine and the date.
 """
 
 from __future__ import annotations
@@ -144,9 +145,12 @@ def aggregate(runs: dict[str, list[dict]]) -> dict:
             tasks = list(counts[0])
             mse = [r["tokenizer"]["val_mse_by_prefix"][k] for r in results
                    if r["tokenizer"].get("val_mse_by_prefix", {}).get(k) is not None]
+            open_loop = [r["open_loop_by_prefix"][k]["executed_mse"] for r in results
+                         if k in (r.get("open_loop_by_prefix") or {})]  # runs before it was measured lack it
             rows[k] = {"success": success_interval(counts),
                        "success_by_task": {t: sum(c[t][0] / c[t][1] for c in counts) / len(counts) for t in tasks},
                        "val_mse": mean_interval(mse) if mse else None,
+                       "open_loop_mse": mean_interval(open_loop) if open_loop else None,
                        "latency_ms": mean_interval([r["latency_ms_by_prefix"][k] for r in results])["mean"]}
         expert = [sum(r["expert_success"].values()) / len(r["expert_success"]) for r in results]
         table[method] = {"by_k": rows, "expert_success": sum(expert) / len(expert),
@@ -158,15 +162,17 @@ def aggregate(runs: dict[str, list[dict]]) -> dict:
 
 def markdown(table: dict, header: str) -> str:
     lines = [header, "", "| method | k | success (mean [95% interval]) | seed s.d. | of expert | per task "
-             "| tokenizer MSE | latency ms | policy steps | train s | seeds × episodes |", "|---" * 11 + "|"]
+             "| tokenizer MSE | open-loop MSE | latency ms | policy steps | train s | seeds × episodes |",
+             "|---" * 12 + "|"]
     for method, entry in table.items():
         for k, row in entry["by_k"].items():
-            s, mse = row["success"], row["val_mse"]
+            s, mse, open_loop = row["success"], row["val_mse"], row.get("open_loop_mse")
             tasks = ", ".join(f"{t.removesuffix('-v3')} {v:.2f}" for t, v in row["success_by_task"].items())
             lines.append(
                 f"| {method} | {k} | {s['mean']:.3f} [{s['low']:.3f}, {s['high']:.3f}] | {s['seed_std']:.3f} | "
                 f"{s['mean'] / entry['expert_success']:.2f} | {tasks} | "
-                + (f"{mse['mean']:.4f} ± {mse['high'] - mse['mean']:.4f}" if mse else "–")
+                + (f"{mse['mean']:.4f} ± {mse['high'] - mse['mean']:.4f}" if mse else "–") + " | "
+                + (f"{open_loop['mean']:.4f} ± {open_loop['high'] - open_loop['mean']:.4f}" if open_loop else "–")
                 + f" | {row['latency_ms']:.2f} | {round(sum(entry['policy_steps']) / len(entry['policy_steps']))} | "
                 f"{entry['train_seconds']['mean']:.0f} | "
                 f"{s['seeds']} × {s['episodes'] // s['seeds']} |")

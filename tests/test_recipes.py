@@ -370,6 +370,7 @@ def test_benchmark_bc_quick_end_to_end(tmp_path):
             s = row["success"]
             assert s["low"] <= s["mean"] <= s["high"] and s["seeds"] == 2 and s["episodes"] == 8
     assert table["oat"]["by_k"]["8"]["val_mse"]["n"] == 2 and table["none"]["by_k"]["chunk"]["val_mse"] is None
+    assert table["oat"]["by_k"]["8"]["open_loop_mse"]["n"] == 2 and table["none"]["by_k"]["chunk"]["open_loop_mse"]
     assert "| none@wall | chunk |" in printed and docs.with_suffix(".png").exists() and (out / "results.md").exists()
     partial = here("benchmark_bc", "--quick", "--aggregate-only", "--tokenizers", "oat", "oatx", "--seeds",
                   "0", "1", "2", "--out", str(out), "--demos-root", demos)
