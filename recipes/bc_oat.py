@@ -29,14 +29,14 @@ from torchrl_oat import distributed, keys, metrics, report
 from torchrl_oat.agent import ChunkAgent, TokenAgent
 from torchrl_oat.bc import TRAIN_DEFAULTS, train_policy
 from torchrl_oat.chunk_policy import ChunkPolicy
-from torchrl_oat.config import parse_fields
+from torchrl_oat.config import make_config, parse_fields
 from torchrl_oat.demos import generate_demos, load_demos, package_versions
 from torchrl_oat.device import module_device, use_bf16
 from torchrl_oat.envs import QUICK_MAX_STEPS
 from torchrl_oat.evaluation import evaluate_agent, latency_by_prefix
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.open_loop import open_loop_error
-from torchrl_oat.policy import TokenPolicy
+from torchrl_oat.policy import TokenPolicy, TokenPolicyConfig
 from torchrl_oat.tokenizer_training import quick_fields, train_config, train_tokenizer
 from torchrl_oat.tokenizers import load_tokenizer
 from torchrl_oat.tokenizers.factory import KINDS
@@ -70,6 +70,9 @@ class Args:
     """Policy training steps (batch 256)."""
     block_size: int = 1
     """Token policy: ids predicted per forward pass (block-wise autoregressive decoding; divides K)."""
+    policy_fields: str = ""
+    """Token policy config overrides, ``field=value,...`` (``TokenPolicyConfig``: e.g. ``dropout=0.1,depth=2``;
+    applied when the policy trains; the run directory does not name them: pass --out)."""
     eval_episodes: int = 50
     """Evaluation episodes per task, for each prefix length."""
     prefixes: tuple[int, ...] = (1, 2, 4, 8)
@@ -122,6 +125,13 @@ def main(args: Args) -> dict:
         tok_fields = parse_fields(args.tokenizer_fields)
     except ValueError as err:
         raise SystemExit(f"--tokenizer-fields: {err}") from None
+    try:
+        policy_fields = parse_fields(args.policy_fields)
+        make_config(TokenPolicyConfig, None, policy_fields, "the token policy")
+    except ValueError as err:
+        raise SystemExit(f"--policy-fields: {err}") from None
+    if policy_fields and args.tokenizer == "none":
+        raise SystemExit("--policy-fields applies to token policies, not --tokenizer none")
     try:
         device = distributed.init(args.device)  # joins torchrun's process group when started by torchrun
     except ValueError as err:
@@ -201,7 +211,7 @@ def main(args: Args) -> dict:
         tick = time.perf_counter()
         blocks = {"block_size": args.block_size} if args.block_size != 1 else {}
         policy = train_policy(windows, tok, cfg=cfg, checkpoint=out / "policy.ckpt", resume=args.resume,
-                              logger=logger, device=device, **small, **blocks)
+                              logger=logger, device=device, **small, **blocks, **policy_fields)
         seconds["policy"] = time.perf_counter() - tick
         if main_rank:
             policy.save(policy_path)

@@ -258,7 +258,12 @@ def test_bc_oat_quick_on_dm_control(tmp_path):
                                                 "applies to --tokenizer oat"),
                                                (["--tokenizer", "none", "--block-size", "2"],
                                                 "applies to token policies"),
-                                               (["--tokenizer-fields", "levels"], "--tokenizer-fields")])
+                                               (["--tokenizer-fields", "levels"], "--tokenizer-fields"),
+                                               (["--policy-fields", "dropout=0.1,wdith=64"],
+                                                "has no config field 'wdith'"),
+                                               (["--policy-fields", "temperature=0"], "temperature must be > 0"),
+                                               (["--tokenizer", "none", "--policy-fields", "dropout=0.1"],
+                                                "--policy-fields applies to token policies")])
 def test_bc_oat_rejects_bad_flags(tmp_path, flags, message):
     assert message in refusal("bc_oat", *flags, "--out", str(tmp_path))
     assert not any(tmp_path.iterdir()), "a refused run writes nothing"
@@ -409,11 +414,16 @@ def test_benchmark_depth_quick(bc_quick_run, tmp_path):
 
 
 def test_export_import_then_train_on_imported_demos(tmp_path):
+    from torchrl_oat.agent import load_agent
+
     here("generate_demos", "--suite", "dm_control", "--tasks", "point_mass-easy", "--episodes", "2",
          "--out", str(tmp_path / "gen"), "--export", "robomimic")
     printed = run("recipes/import_demos.py", "--in", str(tmp_path / "gen.hdf5"), "--out", str(tmp_path / "imported"))
     assert "of dm_control point_mass-easy" in printed
     here("bc_oat", "--quick", "--suite", "dm_control", "--tasks", "point_mass-easy", "--out",
-         str(tmp_path / "run"), "--demos-dir", str(tmp_path / "imported"), "--prefixes", "8")
+         str(tmp_path / "run"), "--demos-dir", str(tmp_path / "imported"), "--prefixes", "8",
+         "--policy-fields", "dropout=0.1,top_k=5")
     assert (tmp_path / "run" / "results.json").exists()
+    policy = load_agent(tmp_path / "run").policy
+    assert (policy.config["dropout"], policy.top_k) == (0.1, 5), "--policy-fields reach the trained policy"
     assert "import_demos:" in refusal("import_demos", "--in", str(tmp_path / "gen"), "--out", str(tmp_path / "x"))
