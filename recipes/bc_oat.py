@@ -73,6 +73,9 @@ class Args:
     policy_fields: str = ""
     """Token policy config overrides, ``field=value,...`` (``TokenPolicyConfig``: e.g. ``dropout=0.1,depth=2``;
     applied when the policy trains; the run directory does not name them: pass --out)."""
+    code_smoothing: float = 0.0
+    """ε: the token policy's targets put this share on ids whose FSQ codes lie near the demo's (oat, oatx, quest;
+    0: plain cross-entropy)."""
     eval_episodes: int = 50
     """Evaluation episodes per task, for each prefix length."""
     prefixes: tuple[int, ...] = (1, 2, 4, 8)
@@ -132,6 +135,10 @@ def main(args: Args) -> dict:
         raise SystemExit(f"--policy-fields: {err}") from None
     if policy_fields and args.tokenizer == "none":
         raise SystemExit("--policy-fields applies to token policies, not --tokenizer none")
+    if args.code_smoothing and args.tokenizer not in ("oat", "oatx", "quest"):
+        raise SystemExit(f"--code-smoothing needs FSQ ids (oat, oatx, quest), not --tokenizer {args.tokenizer}")
+    if not 0.0 <= args.code_smoothing <= 1.0:
+        raise SystemExit(f"--code-smoothing must lie in [0, 1], got {args.code_smoothing}")
     try:
         device = distributed.init(args.device)  # joins torchrun's process group when started by torchrun
     except ValueError as err:
@@ -211,7 +218,8 @@ def main(args: Args) -> dict:
         tick = time.perf_counter()
         blocks = {"block_size": args.block_size} if args.block_size != 1 else {}
         policy = train_policy(windows, tok, cfg=cfg, checkpoint=out / "policy.ckpt", resume=args.resume,
-                              logger=logger, device=device, **small, **blocks, **policy_fields)
+                              logger=logger, device=device, code_smoothing=args.code_smoothing, **small, **blocks,
+                              **policy_fields)
         seconds["policy"] = time.perf_counter() - tick
         if main_rank:
             policy.save(policy_path)

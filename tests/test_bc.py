@@ -54,3 +54,43 @@ def test_train_chunk_policy_returns_the_trained_weights(mw_demos):
         return (p(data.clone())[NORMALIZED_CHUNK_KEY] - target).pow(2).mean().item()
 
     assert mse(policy) < 0.8 * mse(untrained)
+
+
+def test_code_smoothing_rewards_mass_on_ids_with_nearby_codes():
+    import pytest
+    from tensordict import TensorDict
+
+    from torchrl_oat.bc import bc_loss
+    from torchrl_oat.normalize import ActionNormalizer
+    from torchrl_oat.objectives import TokenBCLoss, code_kernel
+    from torchrl_oat.tokenizers.factory import build_tokenizer
+
+    tok = build_tokenizer("oat", ActionNormalizer(-torch.ones(4), torch.ones(4)), 32, width=32)
+    codes = tok.id_codes()
+    assert codes.shape == (1000, 4) and torch.equal(tok.fsq.codes_to_ids(codes), torch.arange(1000))
+    policy = TokenPolicy(obs_dim=5, num_tasks=1, vocab_size=1000, num_tokens=8, width=16, depth=1)
+    target = 555
+    near = int(torch.cdist(codes[target : target + 1], codes)[0].topk(2, largest=False).indices[1])
+    far = int(torch.cdist(codes[target : target + 1], codes)[0].argmax())
+    batch = TensorDict({keys.OBS_HISTORY: torch.zeros(2, 2, 5), keys.TASK: torch.ones(2, 1),
+                        keys.ACTION_TOKENS_KEY: torch.full((2, 8), target)}, [2])
+
+    def loss_when_predicting(loss, wrong):  # the policy puts 90% of each position's mass on `wrong`
+        logits = torch.full((2, 8, 1000), -20.0)
+        logits[..., wrong], logits[..., target] = 2.2, 0.0
+        policy.teacher_forced = lambda td, ids: logits
+        return loss(batch)["loss_token_ce"].item()
+
+    smooth = TokenBCLoss(policy, code_smoothing=(0.5, code_kernel(codes, 0.25)))
+    assert loss_when_predicting(smooth, near) < loss_when_predicting(smooth, far)
+    plain = TokenBCLoss(policy)
+    assert loss_when_predicting(plain, near) == pytest.approx(loss_when_predicting(plain, far))
+    one_hot = TokenBCLoss(policy, code_smoothing=(1.0, torch.eye(1000)))  # a kernel of no width: plain CE
+    assert loss_when_predicting(one_hot, near) == pytest.approx(loss_when_predicting(plain, near), rel=1e-5)
+    with pytest.raises(ValueError, match="FSQ code lattice"):
+        bc_loss(policy, build_tokenizer("bin", ActionNormalizer(-torch.ones(4), torch.ones(4)), 32), 0.1)
+    with pytest.raises(ValueError, match="epsilon"):
+        TokenBCLoss(policy, code_smoothing=(1.5, torch.eye(1000)))
+    with pytest.raises(ValueError, match=r"\[V, V\]"):
+        TokenBCLoss(policy, code_smoothing=(0.1, torch.eye(10)))
+    assert isinstance(bc_loss(policy, tok, 0.1), TokenBCLoss)

@@ -263,7 +263,10 @@ def test_bc_oat_quick_on_dm_control(tmp_path):
                                                 "has no config field 'wdith'"),
                                                (["--policy-fields", "temperature=0"], "temperature must be > 0"),
                                                (["--tokenizer", "none", "--policy-fields", "dropout=0.1"],
-                                                "--policy-fields applies to token policies")])
+                                                "--policy-fields applies to token policies"),
+                                               (["--tokenizer", "bin", "--code-smoothing", "0.1"],
+                                                "--code-smoothing needs FSQ ids"),
+                                               (["--code-smoothing", "2"], "must lie in [0, 1]")])
 def test_bc_oat_rejects_bad_flags(tmp_path, flags, message):
     assert message in refusal("bc_oat", *flags, "--out", str(tmp_path))
     assert not any(tmp_path.iterdir()), "a refused run writes nothing"
@@ -422,7 +425,7 @@ def test_export_import_then_train_on_imported_demos(tmp_path):
     assert "of dm_control point_mass-easy" in printed
     here("bc_oat", "--quick", "--suite", "dm_control", "--tasks", "point_mass-easy", "--out",
          str(tmp_path / "run"), "--demos-dir", str(tmp_path / "imported"), "--prefixes", "8",
-         "--policy-fields", "dropout=0.1,top_k=5")
+         "--policy-fields", "dropout=0.1,top_k=5", "--code-smoothing", "0.2")
     assert (tmp_path / "run" / "results.json").exists()
     policy = load_agent(tmp_path / "run").policy
     assert (policy.config["dropout"], policy.top_k) == (0.1, 5), "--policy-fields reach the trained policy"

@@ -34,7 +34,7 @@ from torchrl_oat import distributed, keys
 from torchrl_oat.chunk_policy import NORMALIZED_CHUNK_KEY, ChunkPolicy
 from torchrl_oat.device import module_device, resolve_device
 from torchrl_oat.normalize import ActionNormalizer
-from torchrl_oat.objectives import TokenBCLoss
+from torchrl_oat.objectives import TokenBCLoss, code_kernel
 from torchrl_oat.policy import TokenPolicy, TokenPolicyConfig
 from torchrl_oat.tokenizers.base import ChunkTokenizer
 from torchrl_oat.training import TrainConfig, ema_model, fit
@@ -76,10 +76,24 @@ def bc_data(windows: DemoWindows, tokenizer: ChunkTokenizer | None, split: str =
     return torch.cat([tokenize(part.to(device)).cpu() for part in data.split(ENCODE_BATCH)])
 
 
-def bc_loss(policy: TokenPolicy | ChunkPolicy):
-    """The BC objective of ``policy``: token cross-entropy, or MSE on the normalised chunk."""
+CODE_SIGMA = 0.25
+"""Width of the code kernel of ``code_smoothing`` (FSQ codes lie in [-1, 1] per dimension, neighbours
+0.25–0.5 apart at the default levels)."""
+
+
+def bc_loss(policy: TokenPolicy | ChunkPolicy, tokenizer: ChunkTokenizer | None = None, code_smoothing: float = 0.0):
+    """The BC objective of ``policy``: token cross-entropy (``code_smoothing`` ε > 0: its targets smoothed over
+    ids with nearby codes of ``tokenizer``, see :class:`TokenBCLoss`), or MSE on the normalised chunk."""
     if isinstance(policy, TokenPolicy):
-        return TokenBCLoss(policy)
+        if not code_smoothing:
+            return TokenBCLoss(policy)
+        codes = tokenizer.id_codes() if tokenizer is not None else None
+        if codes is None:
+            raise ValueError(f"code smoothing needs a tokenizer whose ids index an FSQ code lattice (oat, oatx, "
+                             f"quest), got {getattr(tokenizer, 'kind', None)!r}")
+        return TokenBCLoss(policy, code_smoothing=(code_smoothing, code_kernel(codes, CODE_SIGMA)))
+    if code_smoothing:
+        raise ValueError("code smoothing applies to token policies, not the continuous baseline")
     loss = BCLoss(policy, loss_function="mse")
     loss.set_keys(action=NORMALIZED_CHUNK_KEY)
     return loss
@@ -95,6 +109,7 @@ def train_policy(
     resume: bool = False,
     logger=None,
     device: str | torch.device = "cpu",
+    code_smoothing: float = 0.0,
     **policy_overrides,
 ) -> TokenPolicy | ChunkPolicy:
     """Build and behaviour-clone a policy on ``windows``' train split; returns its EMA weights, in eval mode.
@@ -106,6 +121,7 @@ def train_policy(
         batch_size: windows per step (over all ranks of a ``torchrun`` run).
         checkpoint, resume, logger: see :func:`torchrl_oat.training.fit`.
         device: where the policy trains (the demo buffers stay on the CPU; batches move there).
+        code_smoothing: ε of the code-aware target smoothing (see :func:`bc_loss`; 0: plain cross-entropy).
         **policy_overrides: :class:`TokenPolicy` arguments (``width``, ``depth``, ``top_k``...).
     """
     policy = build_policy(windows, tokenizer, **policy_overrides).to(resolve_device(device))
@@ -113,7 +129,7 @@ def train_policy(
     buffer = sample_buffer(bc_data(windows, tokenizer, normalizer=normalizer),
                            batch_size=distributed.local_batch(batch_size), balance=windows.balance_tasks)
     val = bc_data(windows, tokenizer, "val", normalizer=normalizer)[:2048] if windows.val.shape[0] else None
-    loss = bc_loss(policy)
+    loss = bc_loss(policy, tokenizer, code_smoothing)
 
     def evaluate(ema_loss, step, seconds):
         return {} if val is None else {k: float(v) for k, v in ema_loss(val.clone()).items()}

@@ -49,12 +49,31 @@ def token_targets(ids: torch.Tensor, eos: int | None) -> torch.Tensor:
     return torch.where(after_end(pad), IGNORE, torch.where(pad, eos, ids))
 
 
+def code_kernel(codes: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Soft targets over a code lattice: row ``y`` of the result ``[V, V]`` is ``∝ exp(-|c_v - c_y|² / 2σ²)``
+    over the ids ``v`` whose codes are ``codes [V, C]`` (each row sums to 1; the id itself weighs most).
+
+    Examples:
+        >>> k = code_kernel(torch.tensor([[0.0], [0.5], [1.0]]), sigma=0.5)
+        >>> k.sum(1), k[0].argmax().item(), bool(k[0, 1] > k[0, 2])
+        (tensor([1., 1., 1.]), 0, True)
+    """
+    if sigma <= 0:
+        raise ValueError(f"sigma must be > 0, got {sigma}")
+    dist2 = torch.cdist(codes.float(), codes.float()) ** 2
+    return (-dist2 / (2 * sigma * sigma)).softmax(-1)
+
+
 class TokenBCLoss(LossModule):
     """Behaviour cloning in token space: teacher-forced cross-entropy ``[BOS, t1 .. t_{K-1}] → t1 .. tK``.
 
     Args:
         actor_network: the :class:`~torchrl_oat.policy.TokenPolicy` to train.
         label_smoothing: passed to ``F.cross_entropy``.
+        code_smoothing: ``(ε, kernel)``: the target of id ``y`` becomes ``(1 - ε) onehot(y) + ε kernel[y]`` —
+            with ``kernel`` from :func:`code_kernel` over the tokenizer's codes, the mass goes to the ids whose
+            codes (and so decoded chunks) lie near ``y``'s, so the policy learns which wrong ids are nearly
+            right. ``None``: plain cross-entropy.
 
     Returns (``forward``): ``loss_token_ce`` (mean over the non-ignored positions) and ``token_accuracy``
     (share of positions whose argmax is the target, detached).
@@ -74,10 +93,22 @@ class TokenBCLoss(LossModule):
     tensor_keys: _AcceptedKeys
     out_keys = ["loss_token_ce", "token_accuracy"]
 
-    def __init__(self, actor_network: TokenPolicy, *, label_smoothing: float = 0.0):
+    def __init__(self, actor_network: TokenPolicy, *, label_smoothing: float = 0.0,
+                 code_smoothing: tuple[float, torch.Tensor] | None = None):
         super().__init__()
         self.actor_network = actor_network
         self.label_smoothing = label_smoothing
+        self.code_epsilon, kernel = code_smoothing if code_smoothing is not None else (0.0, None)
+        if kernel is not None:
+            vocab = actor_network.config["vocab_size"]
+            if not 0.0 < self.code_epsilon <= 1.0:
+                raise ValueError(f"code smoothing's epsilon must lie in (0, 1], got {self.code_epsilon}")
+            if kernel.shape != (vocab, vocab):
+                raise ValueError(f"the code kernel must be [V, V] = [{vocab}, {vocab}] (the tokenizer's ids), got "
+                                 f"{list(kernel.shape)}")
+            if actor_network.eos is not None:
+                raise ValueError("code smoothing needs fixed-length ids (this policy ends sequences with an EOS)")
+        self.register_buffer("code_kernel", kernel, persistent=False)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -94,6 +125,10 @@ class TokenBCLoss(LossModule):
         logits = logits.reshape(-1, logits.shape[-1]).float()
         loss = F.cross_entropy(logits, targets, ignore_index=IGNORE, label_smoothing=self.label_smoothing)
         valid = targets != IGNORE
+        if self.code_kernel is not None:  # the kernel's share of the target: E_{v ~ kernel[y]} [-log p(v)]
+            logp = logits[valid].log_softmax(-1)
+            soft = -(self.code_kernel[targets[valid]] * logp).sum(-1).mean()
+            loss = (1 - self.code_epsilon) * loss + self.code_epsilon * soft
         accuracy = (logits.argmax(-1) == targets)[valid].float().mean()
         return TensorDict({"loss_token_ce": loss, "token_accuracy": accuracy.detach()}, [])
 

@@ -83,6 +83,14 @@ class ChunkTokenizer(nn.Module):
         quantization levels)."""
         return tuple(range(1, self.num_tokens + 1)) if self.prefix_decodable else (self.num_tokens,)
 
+    def id_codes(self) -> torch.Tensor | None:
+        """The code vector ``[V, C]`` of every id where the ids index an FSQ code lattice (OAT, OAT×, QueST),
+        else ``None``: what code-aware smoothing of a policy's targets measures distances in."""
+        fsq = getattr(self, "fsq", None)
+        if fsq is None:
+            return None
+        return fsq.ids_to_codes(torch.arange(self.vocab_size, device=self.normalizer.low.device)).float()
+
     # -- checks --------------------------------------------------------------------------------------
     def check_chunk(self, chunk: torch.Tensor) -> None:
         """Raise ``ValueError`` unless ``chunk`` is a finite float tensor ``[*B, H, D]``."""
