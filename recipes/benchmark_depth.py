@@ -3,10 +3,12 @@
     python recipes/benchmark_depth.py --runs runs/bench/bc20/oat-seed0 runs/bench/bc20/oat-seed1 \\
         --out runs/bench/depth --docs docs/results/adaptive_depth
     python recipes/benchmark_depth.py --quick --runs runs/metaworld-mt4-oat-seed0 --out /tmp/depth   # smoke run
+    python recipes/benchmark_depth.py --runs RUN --learned RUN/rl-grpo-k8-depth0.3-seed0/agent.pt ...  # + learned
 
 For each trained OAT run (a ``bc_oat.py`` directory or agent file) every configuration — fixed ``k`` ∈
 ``--prefixes``, :class:`~torchrl_oat.depth.ConfidenceRule` at each ``--confidence`` threshold and
-:class:`~torchrl_oat.depth.RefinementRule` at each ``--refinement`` threshold — is evaluated on the same fixed
+:class:`~torchrl_oat.depth.RefinementRule` at each ``--refinement`` threshold, and with ``--learned`` the run's
+fine-tuned policy with a learned stop head (``rl_finetune.py --adaptive-depth``) — is evaluated on the same fixed
 episodes (the run's seed; ``--episodes`` per task) and its batch-1 decision latency is timed on the same
 observations (``--latency-obs`` states visited by the run's own ``k = K`` policy, round-robin over the
 configurations, one torch thread). Each (run, configuration) evaluation is written to
@@ -53,6 +55,8 @@ class Args:
     """RefinementRule thresholds (RMS move of the executed actions, normalised units)."""
     episodes: int = 50
     """Evaluation episodes per task."""
+    learned: list[str] = ()
+    """Per run (same order), an ``rl_finetune.py --adaptive-depth`` agent file: its learned stop, as "learned"."""
     latency_obs: int = 32
     """Observations the latency is averaged over."""
     out: str = "runs/benchmark_depth"
@@ -87,22 +91,29 @@ def visited_observations(agent: TokenAgent, count: int, seed: int) -> TensorDict
     return torch.cat(rows)[:count].clone()
 
 
-def evaluate_run(args: Args, path: str, out: Path) -> dict:
-    """Every configuration of one run: its evaluation (cached per configuration) and latencies."""
+def evaluate_run(args: Args, path: str, out: Path, learned: str | None = None) -> dict:
+    """Every configuration of one run (and its learned-stop agent): its evaluation (cached per configuration)
+    and latencies."""
     agent = load_agent(path)
     if not isinstance(agent, TokenAgent) or not agent.tokenizer.prefix_decodable:
         raise ValueError(f"{path}: adaptive depth needs an agent with a prefix-decodable tokenizer (OAT), got "
                          f"{type(agent).__name__} {getattr(agent.tokenizer, 'kind', '')}")
     seed = agent.meta.get("seed", 0)
-    table = configs(args, agent.num_tokens)
+    table = {name: (agent, how) for name, how in configs(args, agent.num_tokens).items()}
+    if learned is not None:
+        tuned = load_agent(learned)
+        if getattr(tuned.policy, "stop_head", None) is None:
+            raise ValueError(f"--learned {learned}: its policy has no stop head (rl_finetune.py --adaptive-depth "
+                             "writes one)")
+        table["learned"] = (tuned, None)  # all K ids unless its head stops
     results = {}
-    for name, how in table.items():
+    for name, (who, how) in table.items():
         file = out / f"{name}.json"
         if file.exists():
             results[name] = json.loads(file.read_text())
             continue
         rule = how if isinstance(how, DepthRule) else None
-        r = evaluate_agent(agent, prefix=None if rule else how, depth=rule, episodes_per_task=args.episodes,
+        r = evaluate_agent(who, prefix=None if rule else how, depth=rule, episodes_per_task=args.episodes,
                            num_envs=agent.meta.get("num_envs", 8), max_steps=agent.meta.get("max_steps"), seed=seed,
                            parallel=not args.quick, progress=False)
         report.write_json(file, r)
@@ -110,13 +121,13 @@ def evaluate_run(args: Args, path: str, out: Path) -> dict:
         print(f"  {name}: success {r['success']:.3f}, {r['mean_tokens']:.2f} ids per decision ({r['seconds']:.0f} s)",
               flush=True)
     latency_file = out / "latency.json"
-    if latency_file.exists():
-        latency = json.loads(latency_file.read_text())
-    else:
+    latency = json.loads(latency_file.read_text()) if latency_file.exists() else {}
+    missing = {name: entry for name, entry in table.items() if name not in latency}
+    if missing:  # the configurations not timed yet (all, or ones added since)
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
         obs = visited_observations(agent, args.latency_obs, seed)
-        latency = mean_decision_latency({name: (agent, how) for name, how in table.items()}, obs)
+        latency |= mean_decision_latency(missing, obs)
         torch.set_num_threads(threads)
         report.write_json(latency_file, latency)
     return {"evaluations": results, "latency_ms": latency, "num_tokens": agent.num_tokens}
@@ -160,9 +171,9 @@ def plot(table: dict, frontier: Path, histogram: Path) -> None:
     rows = table["configs"]
     fig, ax = report.subplots(figsize=(5.5, 3.6))
     labels = {"k": "fixed k", "confidence": "stop when confident", "uncertain": "stop when uncertain",
-              "refinement": "refinement rule"}
+              "refinement": "refinement rule", "learned": "learned stop (RL)"}
     for group, marker, color in (("k", "o-", "C0"), ("confidence", "s", "C1"), ("uncertain", "D", "C3"),
-                                 ("refinement", "^", "C2")):
+                                 ("refinement", "^", "C2"), ("learned", "*", "C4")):
         names = [n for n in rows if n.startswith(group) and (group != "k" or n[1:].isdigit())]
         if not names:
             continue
@@ -201,12 +212,14 @@ def main(args: Args) -> dict:
         args.episodes, args.latency_obs = 2, 4
         args.confidence, args.uncertain = args.confidence[-1:], args.uncertain[-1:]
         args.refinement = args.refinement[-1:]
+    if args.learned and len(args.learned) != len(args.runs):
+        raise SystemExit(f"--learned gives one agent per run: {len(args.runs)} runs, {len(args.learned)} agents")
     out = Path(args.out)
     per_run = {}
-    for path in args.runs:
+    for i, path in enumerate(args.runs):
         name = Path(path).parent.name if Path(path).is_file() else Path(path).name
         print(f"== {name}", flush=True)
-        per_run[name] = evaluate_run(args, path, out / name)
+        per_run[name] = evaluate_run(args, path, out / name, args.learned[i] if args.learned else None)
     table = aggregate(per_run)
     table |= {"runs": list(per_run), "episodes_per_task": args.episodes, "latency_obs": args.latency_obs,
               "command": "python " + shlex.join(sys.argv), "machine": report.machine(),

@@ -4,6 +4,7 @@
     python recipes/rl_finetune.py --checkpoint RUN --algo ppo --num-tokens 2               # PPO acting with OAT2
     python recipes/rl_finetune.py --checkpoint RUN --quick --out /tmp/rl                   # a smoke run
     python recipes/rl_finetune.py --checkpoint RUN --collector ray --workers 8             # collect on Ray actors
+    python recipes/rl_finetune.py --checkpoint RUN --adaptive-depth --token-cost 0.3       # learn when to stop
 
 The before / after evaluations use the same fixed episodes (seeds) as ``bc_oat.py``'s. Every stage writes its
 output atomically into ``--out`` and is skipped when it exists; ``--resume`` continues a killed fine-tuning
@@ -25,6 +26,7 @@ from torchrl.record.loggers import get_logger
 from torchrl_oat import report
 from torchrl_oat.agent import TokenAgent, load_agent
 from torchrl_oat.demos import package_versions
+from torchrl_oat.depth import default_lengths
 from torchrl_oat.device import resolve_device
 from torchrl_oat.envs import QUICK_MAX_STEPS, resolve_tasks
 from torchrl_oat.evaluation import evaluate_agent
@@ -73,6 +75,14 @@ class Args:
     """KL penalty to the BC policy (0: none)."""
     entropy_coef: float = RLConfig.entropy_coef
     """Entropy bonus (0: none)."""
+    adaptive_depth: bool = False
+    """Learned depth: add a stop head to the BC policy (at --stop-lengths) and train when to stop with the ids."""
+    stop_lengths: tuple[int, ...] | None = None
+    """The prefix lengths a decision may stop after (default 1, 2, 4, .. below K)."""
+    stop_init: float = 0.05
+    """The fresh stop head's probability of stopping at each of them (0: never, so nothing to learn from)."""
+    token_cost: float = RLConfig.token_cost
+    """λ: each decision pays λ k / K for its k ids (with --adaptive-depth)."""
     max_steps: int | None = None
     """Simulator steps per episode, in fine-tuning and evaluation (default: the agent's bc_oat evaluation cap,
     else the suite's; --quick: 48)."""
@@ -104,8 +114,19 @@ def main(args: Args) -> dict:
         raise SystemExit(f"--checkpoint / --device: {err}") from None
     if not isinstance(agent, TokenAgent):
         raise SystemExit(f"--checkpoint {args.checkpoint}: a continuous ChunkAgent; RL here acts in token space")
+    if args.token_cost and not args.adaptive_depth:
+        raise SystemExit("--token-cost charges the ids of a policy that chooses how many: pass --adaptive-depth")
     run = Path(args.checkpoint).parent if Path(args.checkpoint).is_file() else Path(args.checkpoint)
     tok, policy, bc = agent.tokenizer, agent.policy.to(device), agent.meta
+    if args.adaptive_depth:
+        if not tok.prefix_decodable:
+            raise SystemExit(f"--adaptive-depth needs a prefix-decodable tokenizer; {tok.kind} decodes only "
+                             f"{list(tok.prefix_lengths)} ids")
+        lengths = args.stop_lengths or default_lengths(policy.num_tokens)[:-1]
+        try:
+            learner = policy.with_stop_head(lengths, args.stop_init)
+        except ValueError as err:
+            raise SystemExit(f"--adaptive-depth: {err}") from None
     eval_seed, eval_envs = bc.get("seed", 0), args.num_envs_eval or bc.get("num_envs", 8)
     task_set = agent.tasks
     tasks = task_set if args.tasks is None else resolve_tasks(agent.suite, args.tasks)
@@ -119,7 +140,11 @@ def main(args: Args) -> dict:
     except ValueError as err:
         raise SystemExit(str(err)) from err
     k = cfg.num_tokens or tok.num_tokens
-    out = Path(args.out or run / f"rl-{args.algo}-k{k}-seed{args.seed}")
+    if args.adaptive_depth and k != tok.num_tokens:
+        raise SystemExit(f"--adaptive-depth decides how many of the K = {tok.num_tokens} ids to write: leave "
+                         f"--num-tokens unset (got {k})")
+    depth = f"-depth{args.token_cost:g}" if args.adaptive_depth else ""
+    out = Path(args.out or run / f"rl-{args.algo}-k{k}{depth}-seed{args.seed}")
     out.mkdir(parents=True, exist_ok=True)
     logger = get_logger(args.logger, logger_name=str(out / "logs"), experiment_name="rl_finetune")
     torch.manual_seed(args.seed)
@@ -137,8 +162,11 @@ def main(args: Args) -> dict:
         return result
 
     # 1. before, 2. fine-tune (checkpointed every iteration), 3. after — on the same episodes
-    before = evaluate("before", args.eval_episodes)
+    before = evaluate("before", args.eval_episodes)  # the BC policy, as it was trained
     print(f"before: success {before['success']:.3f} on {before['episodes']} episodes")
+    if args.adaptive_depth:  # from here on the policy with its stop head learns
+        policy = learner
+        agent = TokenAgent(tok, policy, suite=agent.suite, tasks=task_set, num_exec=agent.num_exec, meta=agent.meta)
     policy_path = out / "policy.pt"
     if policy_path.exists():
         policy, record = TokenPolicy.load(policy_path).to(device), json.loads((out / "record.json").read_text())
@@ -151,18 +179,21 @@ def main(args: Args) -> dict:
         TokenAgent(tok, policy, suite=agent.suite, tasks=agent.tasks, num_exec=agent.num_exec,
                    meta={**agent.meta, "rl": asdict(cfg)}).save(out / "agent.pt")
     after = evaluate("after", args.eval_episodes)
-    print(f"after:  success {after['success']:.3f} ({record['env_steps']} env steps, {record['iteration']} "
+    print(f"after:  success {after['success']:.3f}, {after['mean_tokens']:.2f} ids per decision "
+          f"({record['env_steps']} env steps, {record['iteration']} "
           f"iterations, {record['seconds']:.0f} s of fine-tuning)")
 
     results = {
         "success_before": before["success"], "success_after": after["success"],
         "success_before_by_task": before["success_by_task"], "success_after_by_task": after["success_by_task"],
+        "mean_ids_before": before["mean_tokens"], "mean_ids_after": after["mean_tokens"],
         "episodes": after["episodes"], "env_steps": record["env_steps"], "train_episodes": record["episodes"],
         "iterations": record["iteration"], "finetune_s": record["seconds"], "wall_s": time.perf_counter() - start,
         "curve": [{"env_steps": 0, "success": before["success"], "episodes": before["episodes"]}]
                  + [{**e, "episodes": args.curve_episodes * len(tasks)} for e in record["evals"]]
                  + [{"env_steps": record["env_steps"], "success": after["success"], "episodes": after["episodes"]}],
-        "train_curve": [{"env_steps": h["env_steps"], "success": h["train_success"]} for h in record["history"]],
+        "train_curve": [{"env_steps": h["env_steps"], "success": h["train_success"], "ids": h.get("train_ids")}
+                        for h in record["history"]],
         "config": {**asdict(args), "rl": asdict(cfg), "bc": bc}, "versions": package_versions(),
     }
     report.write_json(out / "results.json", results)

@@ -227,3 +227,73 @@ def test_bad_block_sizes_raise():
         small(block_size=2, variable_length=True)
     with pytest.raises(ValueError, match="block_size"):
         small(block_size=0)
+
+
+# -- learned adaptive depth: the stop head ------------------------------------------------------------------
+def stop_policy(init, lengths=(1, 2, 4), **kw):
+    torch.manual_seed(0)
+    plain = TokenPolicy(obs_dim=5, num_tasks=2, vocab_size=50, num_tokens=8, width=32, depth=1, **kw)
+    return plain, plain.with_stop_head(lengths, init)
+
+
+def stop_obs(n=64):
+    g = torch.Generator().manual_seed(1)
+    return TensorDict({keys.OBS_HISTORY: torch.randn(n, 2, 5, generator=g), keys.TASK: torch.eye(2)[[0, 1] * (n // 2)]},
+                      [n])
+
+
+def test_a_never_stopping_head_writes_the_plain_policys_ids():
+    plain, never = stop_policy(0.0)
+    torch.manual_seed(3)
+    a = plain(stop_obs())
+    torch.manual_seed(3)
+    b = never(stop_obs())
+    assert torch.equal(a[keys.ACTION_TOKENS_KEY], b[keys.ACTION_TOKENS_KEY])
+    torch.testing.assert_close(a[TOKEN_LOG_PROB_KEY], b[TOKEN_LOG_PROB_KEY])
+    assert b["vla_action", "depth"].eq(8).all()
+    # no gradient comes out of the impossible stop, and nothing is NaN
+    never.get_dist(b).log_prob(b[keys.ACTION_TOKENS_KEY]).sum().backward()
+    assert never.stop_head.bias.grad.item() == 0 and torch.isfinite(never.stop_head.weight.grad).all()
+
+
+@pytest.mark.parametrize("use_cache", [True, False])
+def test_stopping_is_recorded_in_the_log_probs_and_get_dist(use_cache):
+    _, policy = stop_policy(0.3)
+    ids, logps = policy.sample(stop_obs(2000), use_cache=use_cache)
+    depth = (ids != PAD).sum(-1)
+    assert set(depth.unique().tolist()) == {1, 2, 4, 8}
+    assert (ids[:, :1] != PAD).all() and ((ids == PAD).long().diff(dim=-1) >= 0).all()  # PAD is a suffix
+    shares = torch.stack([(depth == d).float().mean() for d in (1, 2, 4, 8)])  # 0.3, 0.21, 0.147, 0.343
+    torch.testing.assert_close(shares, torch.tensor([0.3, 0.21, 0.147, 0.343]), atol=0.035, rtol=0)
+    td = stop_obs(2000).set(keys.ACTION_TOKENS_KEY, ids)
+    torch.testing.assert_close(policy.get_dist(td).log_prob(ids), logps, atol=2e-5, rtol=0)
+    stopped = depth == 1  # the first PAD carries log 0.3, the next id of the others log 0.7 + its own
+    torch.testing.assert_close(logps[stopped, 1], torch.full((int(stopped.sum()),), 0.3).log())
+    assert (logps[stopped, 2:] == 0).all()
+
+
+def test_greedy_stops_where_the_head_says_more_likely_than_not():
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        assert stop_policy(0.4)[1](stop_obs())["vla_action", "depth"].eq(8).all()
+        assert stop_policy(0.6)[1](stop_obs())["vla_action", "depth"].eq(1).all()
+        assert stop_policy(0.6, lengths=(4,))[1](stop_obs())["vla_action", "depth"].eq(4).all()
+
+
+def test_the_stop_head_saves_loads_and_refuses_bad_settings(tmp_path):
+    plain, policy = stop_policy(0.2)
+    policy.save(tmp_path / "p.pt")
+    loaded = TokenPolicy.load(tmp_path / "p.pt")
+    assert loaded.stop_lengths == (1, 2, 4) and torch.equal(loaded.stop_head.bias, policy.stop_head.bias)
+    with pytest.raises(ValueError, match="stop head already"):
+        policy.with_stop_head((1,))
+    with pytest.raises(ValueError, match=r"stop_lengths must lie in \[1, 8\)"):
+        plain.with_stop_head((0, 8))
+    with pytest.raises(ValueError, match="multiples of the block size"):
+        stop_policy(0.1, lengths=(2, 3), block_size=2)
+    with pytest.raises(ValueError, match="stop_init must lie in"):
+        plain.with_stop_head((1,), init=1.0)
+    with pytest.raises(ValueError, match="fixed-length ids"):
+        TokenPolicy(obs_dim=5, num_tasks=2, vocab_size=50, num_tokens=8, variable_length=True, stop_lengths=(2,))
+    from torchrl_oat.depth import ConfidenceRule
+    with pytest.raises(ValueError, match="learned stop head"):
+        policy.sample(stop_obs(), stop=ConfidenceRule(0.5).bind(plain))

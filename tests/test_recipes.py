@@ -221,7 +221,9 @@ def test_the_scaling_benchmark_quick(bc_quick_run, tmp_path):
 
 @pytest.mark.parametrize(("flags", "message"), [(["--algo", "sac"], "algo must be one of"),
                                                (["--checkpoint", "/nonexistent"], "No such file"),
-                                               (["--device", "tpu"], "not a torch device name")])
+                                               (["--device", "tpu"], "not a torch device name"),
+                                               (["--token-cost", "0.1"], "pass --adaptive-depth"),
+                                               (["--adaptive-depth", "--num-tokens", "2"], "leave --num-tokens unset")])
 def test_rl_finetune_rejects_bad_flags(bc_quick_run, tmp_path, flags, message):
     assert message in refusal("rl_finetune", "--checkpoint", str(bc_quick_run[0]), "--out", str(tmp_path), *flags)
 
@@ -414,6 +416,31 @@ def test_benchmark_depth_quick(bc_quick_run, tmp_path):
     assert (out / "frontier.png").exists() and (out / "depth_by_task.png").exists() and "| k8 |" in printed
     again = here("benchmark_depth", "--quick", "--runs", str(run_dir), "--out", str(out))
     assert "confidence0.9: success" not in again, "every evaluation was cached"
+
+
+def test_rl_finetune_learns_depth_and_benchmark_depth_adds_it(bc_quick_run, tmp_path):
+    """--adaptive-depth: a stop head on the BC policy, trained under a token cost; the tuned agent reloads with
+    it and is one more point of the depth benchmark (evaluated and timed on top of the cached ones)."""
+    from torchrl_oat.agent import load_agent
+
+    run_dir, _ = bc_quick_run
+    out = tmp_path / "learned"
+    here("rl_finetune", "--checkpoint", str(run_dir), "--quick", "--adaptive-depth", "--token-cost", "0.5",
+         "--stop-init", "0.3", "--out", str(out))
+    results = json.loads((out / "results.json").read_text())
+    assert results["mean_ids_before"] == 8 and 1 <= results["mean_ids_after"] <= 8
+    assert results["config"]["rl"]["token_cost"] == 0.5 and all(1 <= c["ids"] <= 8 for c in results["train_curve"])
+    assert "ids / decision" in (out / "results.md").read_text()
+    tuned = load_agent(out / "agent.pt")
+    assert tuned.policy.stop_lengths == (1, 2, 4) and tuned.policy.stop_head is not None
+    depth = tmp_path / "depth"
+    here("benchmark_depth", "--quick", "--runs", str(run_dir), "--prefixes", "8", "--confidence", "--uncertain",
+         "--refinement", "--out", str(depth))
+    printed = here("benchmark_depth", "--quick", "--runs", str(run_dir), "--prefixes", "8", "--confidence",
+                   "--uncertain", "--refinement", "--learned", str(out / "agent.pt"), "--out", str(depth))
+    table = json.loads((depth / "results.json").read_text())
+    assert set(table["configs"]) == {"k8", "learned"} and "learned: success" in printed
+    assert table["configs"]["learned"]["latency_ms"] > 0 and 1 <= table["configs"]["learned"]["mean_tokens"] <= 8
 
 
 def test_export_import_then_train_on_imported_demos(tmp_path):

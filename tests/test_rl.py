@@ -13,7 +13,7 @@ from torchrl_oat.critic import make_critic
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.objectives import TokenPPOLoss, token_kl
 from torchrl_oat.policy import TOKEN_LOG_PROB_KEY, TokenPolicy
-from torchrl_oat.rl import GROUP_KEY, RLConfig, finetune, ppo_update, rollout_env, trajectory_stats
+from torchrl_oat.rl import GROUP_KEY, RLConfig, _advantages, finetune, ppo_update, rollout_env, trajectory_stats
 from torchrl_oat.tokenizers import BinTokenizer, OATTokenizer
 
 TASK = ["coffee-pull"]
@@ -190,3 +190,61 @@ def test_kl_penalty_and_critic():
     assert out["kl_ref"] > 0 and torch.isclose(out["loss_kl"], 0.5 * out["kl_ref"])
     assert not any(p is q for p in TokenPPOLoss(policy, reference=other).parameters() for q in other.parameters())
     assert make_critic(policy, width=16)(td)["state_value"].shape == (4, 1)
+
+
+# -- learned adaptive depth ----------------------------------------------------------------------------------
+def small_oat():
+    torch.manual_seed(0)
+    return OATTokenizer(ActionNormalizer(-torch.ones(4), torch.ones(4)), 8, num_tokens=4, width=32, heads=2,
+                        encoder_depth=1, decoder_depth=1).eval()
+
+
+def test_learned_depth_collects_ragged_ids_whose_log_probs_get_dist_recomputes():
+    oat = small_oat()
+    policy = small_policy(oat).with_stop_head((1, 2), init=0.3).eval()
+    batch = collect(policy, oat, tiny_cfg(trajs_per_iter=8))[0]
+    ids = batch[keys.ACTION_TOKENS_KEY]
+    used = (ids != keys.PAD).sum(-1)
+    assert torch.equal(batch["vla_action", "depth"], used) and {1, 2, 4} <= set(used.unique().tolist())
+    torch.testing.assert_close(policy.get_dist(batch).log_prob(ids), batch[TOKEN_LOG_PROB_KEY], atol=2e-5, rtol=0)
+    out = TokenPPOLoss(policy)(batch.set("advantage", torch.randn(batch.numel(), 1)))
+    assert abs(out["mean_ratio"].item() - 1) < 1e-4
+    assert trajectory_stats(batch)["ids"] == pytest.approx(used.float().mean().item())
+
+
+def test_the_token_cost_is_each_decisions_own_and_teaches_the_head_to_stop_earlier():
+    torch.manual_seed(0)
+    policy = TokenPolicy(obs_dim=39, num_tasks=1, vocab_size=3, num_tokens=4, width=32, depth=1,
+                         top_k=0).with_stop_head((1, 2), init=0.3).eval()
+    batch = bandit_batch(policy, torch.tensor([0, 0, 0, 0]), size=64)
+    batch["next", "reward"] = torch.ones(64, 1)  # every decision succeeds: only the ids differ
+    cost = 0.5 / 4
+    plain = MCAdvantage(64, prompt_key=GROUP_KEY, trajectory_return="sum", keep_return_bounds=(0.0, 1.0))
+    assert _advantages(batch.clone(), plain, None) is None  # GRPO drops an all-success group...
+    kept = MCAdvantage(64, prompt_key=GROUP_KEY, trajectory_return="sum", keep_return_bounds=(0.0, 1.0 + 1e-6))
+    data = _advantages(batch.clone(), kept, None, cost)  # ...unless its ids cost
+    used = (data[keys.ACTION_TOKENS_KEY] != keys.PAD).sum(-1, keepdim=True).float()
+    torch.testing.assert_close(data["advantage"], -cost * (used - used.mean()))
+
+    def mean_depth():
+        torch.manual_seed(1)
+        probe = TensorDict({keys.OBS_HISTORY: torch.zeros(4000, 2, 39), keys.TASK: torch.ones(4000, 1)}, [4000])
+        return policy(probe)["vla_action", "depth"].float().mean().item()
+
+    before = mean_depth()
+    optimizer = torch.optim.Adam(policy.parameters(), lr=5e-2)
+    ppo_update(TokenPPOLoss(policy), optimizer, data, RLConfig(epochs=4, minibatch=64))
+    assert mean_depth() < before - 0.2
+
+
+def test_finetune_with_a_stop_head_and_a_token_cost_resumes_only_as_started(tmp_path):
+    oat = small_oat()
+    head = small_policy(oat).with_stop_head((1, 2), init=0.3)
+    ckpt = tmp_path / "rl.ckpt"
+    record = finetune(agent_of(head, oat), tiny_cfg(reward="sum", token_cost=0.5), checkpoint=ckpt)
+    assert record["history"][0]["updates"] >= 1 and record["history"][0]["train_ids"] < 4
+    with pytest.raises(ValueError, match="stop head"):
+        finetune(agent_of(small_policy(oat), oat), tiny_cfg(reward="sum", token_cost=0.5),
+                 checkpoint=ckpt, resume=True)
+    with pytest.raises(ValueError, match="token_cost must be >= 0"):
+        RLConfig(token_cost=-1.0)

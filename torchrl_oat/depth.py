@@ -45,12 +45,10 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_oat import keys
-from torchrl_oat.keys import PAD
+from torchrl_oat.keys import DEPTH_KEY, PAD
 from torchrl_oat.policy import LOG_PROB_KEY, TOKEN_LOG_PROB_KEY
 from torchrl_oat.wrapper import Wrapper
 
-DEPTH_KEY = ("vla_action", "depth")
-"""The number of ids a decision used ``[*B]`` (int64)."""
 MEASURES = ("max_prob", "entropy")
 STOP_WHEN = ("confident", "uncertain")
 
@@ -76,6 +74,8 @@ class DepthRule:
     def bind(self, policy, tokenizer=None, num_exec: int | None = None) -> DepthRule:
         """Check the rule against a policy (and the tokenizer it writes for) before a decision."""
         K, b = policy.num_tokens, policy.block_size
+        if getattr(policy, "stop_head", None) is not None:
+            raise ValueError("this policy has a learned stop head: it decides its own depth, not a depth rule")
         if policy.eos is not None:
             raise ValueError("adaptive depth needs a fixed-length, prefix-decodable tokenizer; this policy writes "
                              "variable-length sequences (FAST)")

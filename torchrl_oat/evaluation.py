@@ -281,11 +281,9 @@ def _evaluate_collected(agent, policy, task_list, factories, *, per_wave, episod
 def tokens_used(roll: TensorDict, agent, prefix: int | None) -> torch.Tensor:
     """The ids each decision of a rollout used ``[*B, T]``: what an adaptive actor recorded, else ``k``
     (0 for a ``ChunkAgent``)."""
-    from torchrl_oat.depth import DEPTH_KEY
-
     shape = roll.batch_size
-    if DEPTH_KEY in roll.keys(True):
-        return roll[DEPTH_KEY].reshape(shape)
+    if keys.DEPTH_KEY in roll.keys(True):
+        return roll[keys.DEPTH_KEY].reshape(shape)
     return torch.full(shape, (prefix or getattr(agent, "num_tokens", 0)) if agent.tokenizer is not None else 0)
 
 

@@ -24,6 +24,8 @@ PAD = -1
 """Padding id after a variable-length token sequence's end (a suffix only; FAST's ``encode`` writes it)."""
 ACTION = "action"
 """Continuous action ``[*B, D]`` in raw env units."""
+DEPTH_KEY = ("vla_action", "depth")
+"""The number of ids an adaptive-depth decision used ``[*B]`` (int64)."""
 STYLE = "style"
 """The strategy a demo episode's expert followed ``[*B]`` (int64; 0 = the plain expert)."""
 
@@ -32,6 +34,7 @@ __all__ = [
     "ACTION_CHUNK_KEY",
     "ACTION_IS_PAD_KEY",
     "ACTION_TOKENS_KEY",
+    "DEPTH_KEY",
     "EPISODE",
     "OBS",
     "OBS_HISTORY",

@@ -15,6 +15,13 @@ Vocabulary: the tokenizer's ``V`` ids, plus an end-of-sequence id ``EOS = V`` fo
 tokenizers (FAST), plus ``BOS``, which is an input only — the head never scores it, so it is never emitted.
 A variable-length sequence ends at ``EOS``; the ids after it are written as the tokenizer's ``PAD`` (-1).
 
+Learned adaptive depth (``stop_lengths``): a stop head (a linear map of the decoder's state) gives, at each of
+the allowed prefix lengths ``i``, the probability ``σ(s_i)`` of stopping there instead of writing id ``i + 1``;
+a stopped row's later ids are ``PAD``. The stop decision's log-probability is part of the recorded per-token
+log-probabilities (at the first ``PAD``: ``log σ(s_i)``; on the next id when it goes on: ``log(1 - σ(s_i))`` plus
+the id's), and :meth:`TokenPolicy.get_dist` scores it the same way, so token-space RL trains when to stop
+with the ids. :meth:`TokenPolicy.with_stop_head` adds one to a trained policy.
+
 Under TorchRL's ``DETERMINISTIC`` / ``MODE`` exploration the policy takes the argmax; otherwise (``RANDOM``,
 or nothing set) it samples from ``softmax(logits / temperature)`` restricted to the ``top_k`` best ids, as
 the paper does. :meth:`TokenPolicy.get_dist` gives the teacher-forced distribution over stored ids with
@@ -36,8 +43,9 @@ Examples:
 
 from __future__ import annotations
 
+import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 
 import torch
@@ -50,7 +58,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl_oat import keys
 from torchrl_oat.checkpoint import load_module, save_module
 from torchrl_oat.config import make_config
-from torchrl_oat.keys import PAD
+from torchrl_oat.keys import DEPTH_KEY, PAD
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.obs_encoder import ObsEncoder
 from torchrl_oat.token_dist import TokenDist
@@ -87,8 +95,17 @@ class TokenPolicyConfig:
     """Sample among the ``top_k`` best ids (0: the whole vocabulary)."""
     block_size: int = 1
     """``b``: ids predicted per forward pass (BAR); divides ``K``; 1 for variable-length tokenizers."""
+    stop_lengths: tuple[int, ...] = ()
+    """Learned adaptive depth: the prefix lengths after which the policy may stop (each in ``[1, K)`` and a
+    multiple of ``b``; a stop head decides); ``()``: no stop head, every decision writes its ``k`` ids."""
+    stop_init: float = 0.0
+    """The fresh stop head's probability of stopping at each of those lengths, for every observation (its weights
+    start at 0); 0 never stops: the policy then decides exactly as without the head."""
 
     def __post_init__(self):
+        object.__setattr__(self, "stop_lengths", tuple(sorted({int(i) for i in self.stop_lengths})))
+        if not 0.0 <= self.stop_init < 1.0:
+            raise ValueError(f"stop_init must lie in [0, 1), got {self.stop_init}")
         if self.block_size < 1:
             raise ValueError(f"block_size must be >= 1, got {self.block_size}")
         if self.temperature <= 0:
@@ -115,7 +132,8 @@ class TokenPolicy(TensorDictModuleBase):
     Shape:
         - in: ``observation_history [*B, To, O]``, ``task [*B, T]``.
         - out: ``("vla_action", "tokens") [*B, k]`` long, ``("vla_action", "token_log_prob") [*B, k]``,
-          ``action_log_prob [*B]``.
+          ``action_log_prob [*B]``; with a stop head also ``("vla_action", "depth") [*B]``, the ids each
+          decision wrote.
     """
 
     def __init__(self, obs_dim: int, num_tasks: int, vocab_size: int, num_tokens: int, *,
@@ -138,6 +156,12 @@ class TokenPolicy(TensorDictModuleBase):
         if variable_length and cfg.block_size > 1:
             raise ValueError("block-wise decoding (block_size > 1) needs a fixed-length tokenizer: a variable-length "
                              "sequence ends at an EOS the ids after it would not see")
+        bad = [i for i in cfg.stop_lengths if not 1 <= i < num_tokens or i % cfg.block_size]
+        if bad:
+            raise ValueError(f"stop_lengths must lie in [1, {num_tokens}) and be multiples of the block size "
+                             f"{cfg.block_size}, got {bad}")
+        if cfg.stop_lengths and variable_length:
+            raise ValueError("a stop head needs fixed-length ids; a variable-length tokenizer ends at its own EOS")
         self.eos = vocab_size if variable_length else None
         self.num_outputs = vocab_size + int(variable_length)  # ids the head scores
         self.bos = self.num_outputs  # input only
@@ -154,6 +178,17 @@ class TokenPolicy(TensorDictModuleBase):
         nn.init.normal_(self.embed.weight, std=0.02)
         # [K, K] additive: causal, or block-causal for BAR
         self.register_buffer("causal", additive(block_causal_mask(num_tokens, cfg.block_size)), persistent=False)
+        self.stop_lengths = cfg.stop_lengths
+        self.stop_head = None
+        if self.stop_lengths:
+            self.stop_head = nn.Linear(width, 1)  # the stop logit s_i from position i's state
+            nn.init.zeros_(self.stop_head.weight)
+            p = cfg.stop_init
+            nn.init.constant_(self.stop_head.bias, math.log(p / (1 - p)) if p > 0 else float("-inf"))
+            self.out_keys.append(DEPTH_KEY)
+        stop_at = torch.zeros(num_tokens, dtype=torch.bool)
+        stop_at[list(self.stop_lengths)] = True
+        self.register_buffer("stop_at", stop_at, persistent=False)  # [K]: positions where a row may stop
 
     # -- pieces --------------------------------------------------------------------------------------
     def _memory(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -190,9 +225,8 @@ class TokenPolicy(TensorDictModuleBase):
         b = min(self.block_size, ids.shape[1])
         return torch.cat([torch.full_like(ids[:, :b], self.bos), ids[:, : ids.shape[1] - b]], dim=1)
 
-    def teacher_forced(self, td: TensorDictBase, ids: torch.Tensor | None = None) -> torch.Tensor:
-        """Raw logits ``[*B, k, V_out]`` (no temperature, no top-k: what BC trains) for the ids at
-        ``("vla_action", "tokens")`` (or ``ids``), each position conditioned on the ids before it."""
+    def _hidden(self, td: TensorDictBase, ids: torch.Tensor | None = None) -> torch.Tensor:
+        """The decoder's final states ``[*B, k, d]`` (before the output norm), teacher-forced on the stored ids."""
         ids = td.get(keys.ACTION_TOKENS_KEY) if ids is None else ids
         batch, k = ids.shape[:-1], ids.shape[-1]
         if not 1 <= k <= self.num_tokens:
@@ -201,7 +235,25 @@ class TokenPolicy(TensorDictModuleBase):
         x = self.embed(self._inputs(ids.reshape(-1, k))) + self.pos[:k]  # [B, k, d]
         for i, block in enumerate(self.blocks):
             x = block(x, mask=self.causal[:k, :k], context_kv=(mk[i], mv[i]))
-        return self._head(x).reshape(*batch, k, -1)
+        return x.reshape(*batch, k, -1)
+
+    def teacher_forced(self, td: TensorDictBase, ids: torch.Tensor | None = None) -> torch.Tensor:
+        """Raw logits ``[*B, k, V_out]`` (no temperature, no top-k: what BC trains) for the ids at
+        ``("vla_action", "tokens")`` (or ``ids``), each position conditioned on the ids before it."""
+        return self._head(self._hidden(td, ids))
+
+    def _stop_logit(self, x: torch.Tensor) -> torch.Tensor:
+        """Decoder states ``[..., d]`` → the stop logits ``s`` ``[...]`` (fp32)."""
+        return self.stop_head(self.norm(x)).squeeze(-1).float()
+
+    def _with_stop(self, logits: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Per-position logits over the ids ``[*B, k, V_out]`` and the states ``[*B, k, d]`` → log-probabilities
+        over the ids and a last category, STOP ``[*B, k, V_out + 1]``: ``log σ(s)`` for STOP and
+        ``log(1 - σ(s))`` added to the ids' where a row may stop, STOP impossible elsewhere."""
+        s, at = self._stop_logit(x), self.stop_at[: logits.shape[-2]]
+        go = torch.where(at, F.logsigmoid(-s), 0.0)
+        halt = torch.where(at, F.logsigmoid(s), float("-inf"))
+        return torch.cat([logits.log_softmax(-1) + go[..., None], halt[..., None]], dim=-1)
 
     def logits(self, td: TensorDictBase, ids: torch.Tensor | None = None) -> torch.Tensor:
         """Teacher-forced logits as sampling sees them: temperature-scaled, ``-inf`` outside the top k."""
@@ -215,9 +267,13 @@ class TokenPolicy(TensorDictModuleBase):
 
     def get_dist(self, td: TensorDictBase) -> TokenDist:
         """The teacher-forced distribution over the stored ids (one categorical per position, fp32), with the
-        untruncated logits at ``raw_logits``."""
-        raw = self.teacher_forced(td).float() / self.temperature
-        return TokenDist(self._mask_top_k(raw), self.eos, raw_logits=raw)
+        untruncated logits of the ids at ``raw_logits``. With a stop head each position's categorical has one
+        more category, STOP (index ``V_out``), which a row's first ``PAD`` is scored as."""
+        x = self._hidden(td)
+        raw = self._head(x).float() / self.temperature
+        if self.stop_head is None:
+            return TokenDist(self._mask_top_k(raw), self.eos, raw_logits=raw)
+        return TokenDist(self._with_stop(self._mask_top_k(raw), x), self.num_outputs, raw_logits=raw)
 
     # -- sampling ------------------------------------------------------------------------------------
     def _support(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -250,20 +306,22 @@ class TokenPolicy(TensorDictModuleBase):
                 with the next block's log-probabilities ``[B, n, V']`` over what sampling draws from (temperature,
                 top-k support), it returns the rows that end at ``i`` ids ``[B]`` (or ``None``: none); an ended
                 row's later ids are ``PAD`` with log-prob 0, and the loop ends when every row has (before drawing
-                any more ids).
+                any more ids). Not with a stop head, which decides itself.
         """
         k = self.num_tokens if num_tokens is None else num_tokens
         if not 1 <= k <= self.num_tokens:
             raise ValueError(f"num_tokens must be in [1, {self.num_tokens}], got {k}")
         if greedy is None:
             greedy = exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE)
+        if stop is not None and self.stop_head is not None:
+            raise ValueError("this policy has a learned stop head: it decides its own depth, not a depth rule")
         mk, mv = self._memory(td)
         B, d, h, b = mk.shape[1], self.pos.shape[-1], self.blocks[0].heads, self.block_size
         device = mk.device
         ids = torch.full((B, k), PAD, dtype=torch.long, device=device)
         logps = torch.zeros(B, k, device=device)
         ended = torch.zeros(B, dtype=torch.bool, device=device)  # rows past their EOS, or stopped
-        ragged = self.eos is not None or stop is not None
+        ragged = self.eos is not None or stop is not None or self.stop_head is not None
         x = self.embed.weight[self.bos].expand(B, min(b, k), d) + self.pos[: min(b, k)]  # [B, n, d]: the 1st block
         cache = x.new_empty(len(self.blocks), 2, B, h, k, d // h) if use_cache else None
         weights = [block.step_weights() for block in self.blocks] if use_cache else None
@@ -284,12 +342,22 @@ class TokenPolicy(TensorDictModuleBase):
                     ended = ended | rows
                     if ended.all():
                         break
+            go = None  # log(1 - σ(s)) of the rows that may stop here
+            if self.stop_head is not None and i in self.stop_lengths:
+                s = self._stop_logit(x[:, -n])  # [B]: position i's state
+                halt = self._halt(s, greedy) & ~ended
+                logps[:, i] = torch.where(halt, F.logsigmoid(s), 0.0)  # the first PAD carries the stop
+                go, ended = F.logsigmoid(-s), ended | halt
+                if ended.all():
+                    break
             tok, logp = self._pick(support, index, greedy)  # [B, n]
+            if go is not None:
+                logp[:, 0] += go
             if not ragged:  # fixed length: no sequence ends early
                 ids[:, i : i + n], logps[:, i : i + n] = tok, logp
             else:
                 ids[:, i : i + n] = torch.where(ended[:, None], PAD, tok)
-                logps[:, i : i + n] = torch.where(ended[:, None], 0.0, logp)
+                logps[:, i : i + n] = torch.where(ended[:, None], logps[:, i : i + n], logp)
                 if self.eos is not None:  # b = 1
                     ended = ended | (tok[:, 0] == self.eos)
                     if ended.all():
@@ -300,6 +368,16 @@ class TokenPolicy(TensorDictModuleBase):
         if self.eos is not None:
             ids = ids.masked_fill(ids == self.eos, PAD)  # the tokenizer's own end marker
         return ids, logps
+
+    @staticmethod
+    def _halt(s: torch.Tensor, greedy: bool) -> torch.Tensor:
+        """Stop logits ``[B]`` → the rows that stop: ``σ(s) > 1/2`` (greedy), else a Bernoulli draw — skipped
+        (no random numbers used) where no row can stop, so a never-stopping head leaves the ids' draws as they are."""
+        if greedy:
+            return s > 0
+        if torch.isneginf(s).all():
+            return torch.zeros_like(s, dtype=torch.bool)
+        return torch.rand_like(s) < torch.sigmoid(s)
 
     def forward(self, tensordict: TensorDictBase, num_tokens: int | None = None) -> TensorDictBase:
         """Write ids, per-token log-probs and their sum for the observations in ``tensordict``.
@@ -312,7 +390,21 @@ class TokenPolicy(TensorDictModuleBase):
         tensordict.set(keys.ACTION_TOKENS_KEY, ids.reshape(*batch, -1))
         tensordict.set(TOKEN_LOG_PROB_KEY, logps.reshape(*batch, -1))
         tensordict.set(LOG_PROB_KEY, logps.sum(-1).reshape(batch))
+        if self.stop_head is not None:
+            tensordict.set(DEPTH_KEY, (ids != PAD).sum(-1).reshape(batch))
         return tensordict
+
+    def with_stop_head(self, lengths: Sequence[int], init: float = 0.05) -> TokenPolicy:
+        """A copy of this policy with a fresh stop head at ``lengths`` (see :class:`TokenPolicyConfig`'s
+        ``stop_lengths``): the same weights, stopping with probability ``init`` at each of them until trained
+        (``init = 0``: never, the ids this policy writes)."""
+        if self.stop_head is not None:
+            raise ValueError(f"this policy has a stop head already (at {list(self.stop_lengths)})")
+        policy = type(self)(**{**self.config, "stop_lengths": tuple(lengths), "stop_init": init})
+        missing, unexpected = policy.load_state_dict(self.state_dict(), strict=False)
+        if unexpected or set(missing) != {"stop_head.weight", "stop_head.bias"}:
+            raise RuntimeError(f"with_stop_head: unexpected state mismatch (missing {missing}, extra {unexpected})")
+        return policy.to(self.pos.device).train(self.training)
 
     def with_prefix(self, prefix: int | None) -> PrefixActor:
         """This policy deciding with ``prefix`` ids (``None``: all ``K``); the policy itself is not changed."""

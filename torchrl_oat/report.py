@@ -125,12 +125,15 @@ def rl_table(results: dict) -> str:
         <BLANKLINE>
     """
     tasks = list(results["success_before_by_task"])
-    lines = ["| | success | ± s.e. | " + " | ".join(tasks) + " | env steps |", "|---" * (len(tasks) + 4) + "|"]
+    ids = "mean_ids_before" in results  # ids per decision (an adaptive-depth run)
+    lines = ["| | success | ± s.e. | " + " | ".join(tasks) + " | env steps |" + (" ids / decision |" if ids else ""),
+             "|---" * (len(tasks) + 4 + ids) + "|"]
     for name, steps in (("before", 0), ("after", results["env_steps"])):
         success = results[f"success_{name}"]
         se = math.sqrt(success * (1 - success) / results["episodes"])
         per_task = " | ".join(f"{results[f'success_{name}_by_task'][t]:.2f}" for t in tasks)
-        lines.append(f"| {name} | {success:.3f} | {se:.3f} | {per_task} | {steps} |")
+        extra = f" {results[f'mean_ids_{name}']:.2f} |" if ids else ""
+        lines.append(f"| {name} | {success:.3f} | {se:.3f} | {per_task} | {steps} |{extra}")
     return "\n".join(lines) + "\n"
 
 

@@ -17,8 +17,14 @@ sum over its tokens (``k`` may be a prefix: ``RLConfig.num_tokens``). One iterat
    (``SamplerWithoutReplacement`` minibatches), Adam, gradient clipping.
 
 The reward is the sparse success (1 at the decision that succeeds; the episode ends there) or the env's dense
-reward summed over the chunk (``reward="sum"``). Training episodes are seeded apart from the evaluation ones
-(``RL_SEED``). :func:`finetune` checkpoints atomically after every iteration and ``resume=True`` continues.
+reward summed over the chunk (``reward="sum"``). Learned adaptive depth (a policy with a stop head,
+:meth:`~torchrl_oat.policy.TokenPolicy.with_stop_head`) trains when to stop with the ids; ``token_cost = λ``
+charges each decision ``λ k_t / K`` for the ``k_t`` ids it wrote: PPO subtracts it from the decision's reward,
+GRPO from the decision's advantage (``-λ (k_t - k̄) / K``, ``k̄`` the batch mean) — an immediate, known cost,
+so it is credited to the decision that paid it, neither revives the groups whose successes are all equal nor is
+rescaled by a group's standard deviation (groups that all succeed are kept for it: their ids can still be saved).
+Training episodes are seeded apart from the evaluation ones (``RL_SEED``). :func:`finetune` checkpoints
+atomically after every iteration and ``resume=True`` continues.
 
 Examples:
     >>> import torch
@@ -109,6 +115,8 @@ class RLConfig:
     """Weight of the KL penalty to the frozen starting policy (0: none)."""
     entropy_coef: float = 0.0
     """Weight of the entropy bonus (0: none)."""
+    token_cost: float = 0.0
+    """``λ``: a decision that writes ``k`` of the ``K`` ids pays ``λ k / K`` (see the module; 0: no cost)."""
     gamma: float = 0.99
     """Discount per decision (PPO's GAE)."""
     lmbda: float = 0.95
@@ -148,6 +156,8 @@ class RLConfig:
         for name in ("num_envs", "trajs_per_iter", "epochs", "minibatch", "iterations"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.token_cost < 0:
+            raise ValueError(f"token_cost must be >= 0, got {self.token_cost}")
         if not 0 < self.clip_low < 1 or self.clip_high <= 0:
             raise ValueError(f"clip_low must be in (0, 1) and clip_high > 0, got {self.clip_low}, {self.clip_high}")
 
@@ -190,14 +200,16 @@ def group_size(cfg: RLConfig) -> int:
 
 
 def trajectory_stats(batch: TensorDictBase) -> dict[str, float]:
-    """Episodes, successes, returns and simulator steps of a flat batch of complete trajectories."""
+    """Episodes, successes, returns, simulator steps and mean ids per decision of a flat batch of complete
+    trajectories."""
     done = batch["next", "done"].reshape(-1)
     episode = done.long().cumsum(0) - done.long()  # [N]: the trajectory of each decision
     count = int(done.sum())
     success = batch["next", keys.SUCCESS].reshape(-1)[done].float()  # episodes end at their first success
     returns = torch.zeros(count).index_add_(0, episode, batch["next", "reward"].reshape(-1))
     return {"episodes": count, "success": float(success.mean()), "return": float(returns.mean()),
-            "env_steps": int(batch["next", "step_count"].reshape(-1)[done].sum()), "decisions": int(done.numel())}
+            "env_steps": int(batch["next", "step_count"].reshape(-1)[done].sum()), "decisions": int(done.numel()),
+            "ids": float(ids_written(batch).mean())}
 
 
 def finetune(
@@ -258,6 +270,10 @@ def finetune(
         state = read_payload(path, CHECKPOINT_FORMAT, "RL checkpoint")
         if run_fields(state["config"]) != run_fields(asdict(cfg)):
             raise ValueError(f"{path} was written with another RL config; remove it or match the config")
+        if set(state["policy"]) != set(policy.state_dict()):
+            raise ValueError(f"{path} holds a policy {'with' if 'stop_head.bias' in state['policy'] else 'without'} "
+                             f"a stop head and this one is {'with' if policy.stop_head is not None else 'without'}: "
+                             "resume it as it was started (--adaptive-depth or not)")
         policy.load_state_dict(state["policy"])
         if critic is not None:
             critic.load_state_dict(state["critic"])
@@ -269,8 +285,11 @@ def finetune(
 
     advantage = None
     if cfg.algo == "grpo":
+        bounds = None
+        if cfg.reward == "success":  # drop groups that all failed (and all succeeded, unless their ids cost)
+            bounds = (0.0, 1.0 + 1e-6 if cfg.token_cost > 0 else 1.0)
         advantage = MCAdvantage(cfg.group_size, prompt_key=GROUP_KEY, trajectory_return="sum",
-                                keep_return_bounds=(0.0, 1.0) if cfg.reward == "success" else None)
+                                keep_return_bounds=bounds)
     actor = policy.with_prefix(k)
     # workers of the other engines act with CPU copies, which update_policy_weights_ refreshes after each update
     acting = actor if cfg.collector == "local" or device.type == "cpu" else copy.deepcopy(actor).cpu()
@@ -286,7 +305,7 @@ def finetune(
         for batch in collected(collector, cfg, record):
             stats = trajectory_stats(batch)
             batch = batch.to(device)
-            data = _advantages(batch, advantage, loss)
+            data = _advantages(batch, advantage, loss, cfg.token_cost / policy.num_tokens)
             figures = ppo_update(loss, optimizer, data, cfg) if data is not None else {}
             if acting is not actor:
                 acting.load_state_dict(actor.state_dict())
@@ -341,10 +360,23 @@ def collected(collector, cfg: RLConfig, record: dict):
         yield batch
 
 
-def _advantages(batch: TensorDictBase, advantage: MCAdvantage | None, loss: TokenPPOLoss) -> TensorDictBase | None:
-    """GRPO: the decisions of the groups this batch completes (``None`` if none); PPO: GAE over the batch."""
+def ids_written(data: TensorDictBase) -> torch.Tensor:
+    """The ids each decision wrote ``[*B, 1]`` (float; the ones before a ``PAD`` suffix)."""
+    return (data.get(keys.ACTION_TOKENS_KEY) != keys.PAD).sum(-1, keepdim=True).float()
+
+
+def _advantages(batch: TensorDictBase, advantage: MCAdvantage | None, loss: TokenPPOLoss,
+                cost: float = 0.0) -> TensorDictBase | None:
+    """GRPO: the decisions of the groups this batch completes (``None`` if none); PPO: GAE over the batch.
+    ``cost``: per id written (``λ / K``), from each decision's advantage (GRPO) or reward (PPO)."""
     if advantage is not None:
-        return advantage.inv(batch.exclude("collector"))
+        data = advantage.inv(batch.exclude("collector"))
+        if data is not None and cost > 0:
+            used = ids_written(data)
+            data.set("advantage", data.get("advantage") - cost * (used - used.mean()))
+        return data
+    if cost > 0:
+        batch.set(("next", "reward"), batch.get(("next", "reward")) - cost * ids_written(batch))
     with torch.no_grad():
         return loss.value_estimator(batch)
 
