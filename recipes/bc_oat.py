@@ -38,7 +38,7 @@ from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.open_loop import open_loop_error
 from torchrl_oat.policy import TokenPolicy, TokenPolicyConfig
 from torchrl_oat.tokenizer_training import quick_fields, train_config, train_tokenizer
-from torchrl_oat.tokenizers import load_tokenizer
+from torchrl_oat.tokenizers import REGISTRY, load_tokenizer
 from torchrl_oat.tokenizers.factory import KINDS
 from torchrl_oat.tokenizers.oat import OAT_REFERENCE
 from torchrl_oat.training import TrainConfig
@@ -135,8 +135,9 @@ def main(args: Args) -> dict:
         raise SystemExit(f"--policy-fields: {err}") from None
     if policy_fields and args.tokenizer == "none":
         raise SystemExit("--policy-fields applies to token policies, not --tokenizer none")
-    if args.code_smoothing and args.tokenizer not in ("oat", "oatx", "quest"):
-        raise SystemExit(f"--code-smoothing needs FSQ ids (oat, oatx, quest), not --tokenizer {args.tokenizer}")
+    if args.code_smoothing and (args.tokenizer == "none" or not REGISTRY[args.tokenizer].lattice_ids):
+        lattice = ", ".join(kind for kind in KINDS if REGISTRY[kind].lattice_ids)
+        raise SystemExit(f"--code-smoothing needs FSQ ids ({lattice}), not --tokenizer {args.tokenizer}")
     if not 0.0 <= args.code_smoothing <= 1.0:
         raise SystemExit(f"--code-smoothing must lie in [0, 1], got {args.code_smoothing}")
     try:

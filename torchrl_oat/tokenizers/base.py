@@ -42,6 +42,8 @@ class ChunkTokenizer(nn.Module):
     ``decode`` may fail on some sequences: it then sets ``last_failed [B]`` for the batch it decoded."""
     learned: ClassVar[bool] = False
     """Whether the tokenizer has weights trained by gradient descent (see :mod:`torchrl_oat.training`)."""
+    lattice_ids: ClassVar[bool] = False
+    """Whether the ids index an FSQ code lattice (OAT, OAT×, QueST): :meth:`id_codes` then gives each id's code."""
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -86,10 +88,9 @@ class ChunkTokenizer(nn.Module):
     def id_codes(self) -> torch.Tensor | None:
         """The code vector ``[V, C]`` of every id where the ids index an FSQ code lattice (OAT, OAT×, QueST),
         else ``None``: what code-aware smoothing of a policy's targets measures distances in."""
-        fsq = getattr(self, "fsq", None)
-        if fsq is None:
+        if not self.lattice_ids:
             return None
-        return fsq.ids_to_codes(torch.arange(self.vocab_size, device=self.normalizer.low.device)).float()
+        return self.fsq.ids_to_codes(torch.arange(self.vocab_size, device=self.normalizer.low.device)).float()
 
     # -- checks --------------------------------------------------------------------------------------
     def check_chunk(self, chunk: torch.Tensor) -> None:

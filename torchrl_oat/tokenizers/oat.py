@@ -195,6 +195,7 @@ class OATTokenizer(ChunkTokenizer):
     kind = "oat"
     prefix_decodable = True
     learned = True
+    lattice_ids = True
 
     def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, config: OATConfig | None = None, **fields):
         cfg = make_config(OATConfig, config, fields, f"{type(self).__name__}")

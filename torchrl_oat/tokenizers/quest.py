@@ -86,6 +86,7 @@ class QueSTTokenizer(ChunkTokenizer):
 
     kind = "quest"
     learned = True
+    lattice_ids = True
 
     def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, config: QueSTConfig | None = None,
                  **fields):
