@@ -83,6 +83,8 @@ class Args:
     """The fresh stop head's probability of stopping at each of them (0: never, so nothing to learn from)."""
     token_cost: float = RLConfig.token_cost
     """λ: each decision pays λ k / K for its k ids (with --adaptive-depth)."""
+    stop_lr: float = RLConfig.stop_lr
+    """Learning rate of the stop head (with --adaptive-depth)."""
     max_steps: int | None = None
     """Simulator steps per episode, in fine-tuning and evaluation (default: the agent's bc_oat evaluation cap,
     else the suite's; --quick: 48)."""

@@ -241,8 +241,12 @@ def test_finetune_with_a_stop_head_and_a_token_cost_resumes_only_as_started(tmp_
     oat = small_oat()
     head = small_policy(oat).with_stop_head((1, 2), init=0.3)
     ckpt = tmp_path / "rl.ckpt"
+    bias = head.stop_head.bias.detach().clone()
     record = finetune(agent_of(head, oat), tiny_cfg(reward="sum", token_cost=0.5), checkpoint=ckpt)
-    assert record["history"][0]["updates"] >= 1 and record["history"][0]["train_ids"] < 4
+    updates = record["history"][0]["updates"]
+    assert updates >= 1 and record["history"][0]["train_ids"] < 4
+    moved = (head.stop_head.bias.detach() - bias).abs().item()  # Adam at stop_lr: ~stop_lr per update
+    assert 0.3 * RLConfig.stop_lr * updates < moved <= 1.01 * RLConfig.stop_lr * updates
     with pytest.raises(ValueError, match="stop head"):
         finetune(agent_of(small_policy(oat), oat), tiny_cfg(reward="sum", token_cost=0.5),
                  checkpoint=ckpt, resume=True)

@@ -105,6 +105,9 @@ class RLConfig:
     """Decisions per gradient step."""
     lr: float = 1e-4
     """Adam learning rate of the policy."""
+    stop_lr: float = 3e-3
+    """Adam learning rate of a stop head (learned depth): a fresh two-parameter-per-feature logistic map, which at
+    the policy's rate would move its logit by ~0.1 in a thousand updates."""
     critic_lr: float = 3e-4
     """Adam learning rate of the critic (PPO)."""
     clip_low: float = 0.2
@@ -156,6 +159,8 @@ class RLConfig:
         for name in ("num_envs", "trajs_per_iter", "epochs", "minibatch", "iterations"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.stop_lr <= 0:
+            raise ValueError(f"stop_lr must be > 0, got {self.stop_lr}")
         if self.token_cost < 0:
             raise ValueError(f"token_cost must be >= 0, got {self.token_cost}")
         if not 0 < self.clip_low < 1 or self.clip_high <= 0:
@@ -260,7 +265,10 @@ def finetune(
                         entropy_coeff=cfg.entropy_coef, normalize_advantage=critic is not None)
     if critic is not None:
         loss.make_value_estimator(ValueEstimators.GAE, gamma=cfg.gamma, lmbda=cfg.lmbda)
-    params = [{"params": list(policy.parameters()), "lr": cfg.lr}]
+    head = [] if policy.stop_head is None else list(policy.stop_head.parameters())
+    params = [{"params": [p for p in policy.parameters() if all(p is not h for h in head)], "lr": cfg.lr}]
+    if head:
+        params.append({"params": head, "lr": cfg.stop_lr})
     if critic is not None:
         params.append({"params": list(critic.parameters()), "lr": cfg.critic_lr})
     optimizer = torch.optim.Adam(params)
