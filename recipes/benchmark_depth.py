@@ -55,7 +55,7 @@ class Args:
     """RefinementRule thresholds (RMS move of the executed actions, normalised units)."""
     episodes: int = 50
     """Evaluation episodes per task."""
-    learned: list[str] = ()
+    learned: tuple[str, ...] = ()
     """Per run (same order), an ``rl_finetune.py --adaptive-depth`` agent file: its learned stop, as "learned"."""
     latency_obs: int = 32
     """Observations the latency is averaged over."""
