@@ -106,8 +106,8 @@ class RLConfig:
     lr: float = 1e-4
     """Adam learning rate of the policy."""
     stop_lr: float = 3e-3
-    """Adam learning rate of a stop head (learned depth): a fresh two-parameter-per-feature logistic map, which at
-    the policy's rate would move its logit by ~0.1 in a thousand updates."""
+    """Adam learning rate of a stop head (learned depth): a fresh linear map (``d`` weights and a bias) whose logit
+    would move by only ~0.1 in a thousand updates at the policy's rate."""
     critic_lr: float = 3e-4
     """Adam learning rate of the critic (PPO)."""
     clip_low: float = 0.2
