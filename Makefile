@@ -23,7 +23,7 @@ bc: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest $(ARGS)
+	$(PY) -m pytest --durations=15 $(ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

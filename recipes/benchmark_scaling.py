@@ -11,7 +11,7 @@ warm-up batch; simulator steps per second of collection alone (no updates). ``ev
 ``--eval-episodes`` fixed episodes per task at the agent's full prefix. ``ddp``: ``train_tokenizer.py`` for
 ``--ddp-steps`` steps, one process with 2 threads and ``torchrun --nproc-per-node 2`` (1 thread each), per
 seed, reporting steps/s and the validation MSE by prefix. ``update``: the learner's side of an iteration, one
-``ppo_update`` (RLConfig's epochs and minibatch) on a collected batch of the RL default's 64 trajectories,
+``ppo_update`` (RLConfig's epochs and minibatch) on a collected batch of 64 trajectories (PPO's default iteration),
 in seconds per decision — with ``collect``'s per-worker rate, what an estimate for more workers needs. Each
 part writes ``OUT/<part>.json`` (skipped when it exists) and the whole ``OUT/scaling.md``.
 """
@@ -38,7 +38,7 @@ from torchrl_oat.demos import load_demos
 from torchrl_oat.envs import DEFAULT_MAX_STEPS
 from torchrl_oat.evaluation import evaluate_agent
 from torchrl_oat.objectives import TokenPPOLoss
-from torchrl_oat.rl import RLConfig, ppo_update, rollout_factories, trajectory_stats
+from torchrl_oat.rl import ALGO_DEFAULTS, RLConfig, ppo_update, rollout_factories, trajectory_stats
 from torchrl_oat.tokenizers import load_tokenizer
 from torchrl_oat.windows import DemoWindows
 
@@ -106,7 +106,7 @@ def collect_rate(agent, engine: str, workers: int, args: Args) -> dict:
 
 def update_time(agent, args: Args) -> dict:
     cfg = RLConfig(num_envs=args.num_envs, group_size=args.group_size, max_steps=args.max_steps, progress=False,
-                   trajs_per_iter=4 if args.quick else RLConfig.trajs_per_iter)
+                   trajs_per_iter=4 if args.quick else ALGO_DEFAULTS["ppo"]["trajs_per_iter"])
     decisions = -(-(cfg.max_steps or DEFAULT_MAX_STEPS[agent.suite]) // agent.num_exec)
     collector = make_collector(rollout_factories(agent, agent.tasks, cfg), agent.actor(),
                                trajs_per_batch=cfg.trajs_per_iter, max_traj_len=decisions)

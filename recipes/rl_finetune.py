@@ -63,14 +63,14 @@ class Args:
     """Collection processes / Ray actors for --collector multiproc / ray."""
     ray_address: str | None = None
     """The Ray cluster to join with --collector ray (default: start a local one)."""
-    trajs_per_iter: int = RLConfig.trajs_per_iter
-    """Complete trajectories per iteration."""
+    trajs_per_iter: int | None = None
+    """Complete trajectories per iteration (default: 128 for grpo, 64 for ppo)."""
     epochs: int = RLConfig.epochs
     """Passes over each iteration's decisions."""
     minibatch: int = RLConfig.minibatch
     """Decisions per gradient step."""
-    lr: float = RLConfig.lr
-    """Policy learning rate."""
+    lr: float | None = None
+    """Policy learning rate (default: 5e-5 for grpo, 1e-4 for ppo)."""
     kl_coef: float = RLConfig.kl_coef
     """KL penalty to the BC policy (0: none)."""
     entropy_coef: float = RLConfig.entropy_coef

@@ -135,7 +135,7 @@ def test_finetune_grpo_runs_checkpoints_and_resumes(tok, tmp_path):
     ckpt = tmp_path / "rl.ckpt"
     first = finetune(agent_of(policy, tok), tiny_cfg(iterations=1, reward="sum"), checkpoint=ckpt)
     assert first["iteration"] == 1 and ckpt.exists()
-    with pytest.raises(ValueError, match="another RL config"):
+    with pytest.raises(ValueError, match=r"another RL config: iterations=1 \(now 2\);"):
         finetune(agent_of(policy, tok), cfg, checkpoint=ckpt, resume=True)
     record = finetune(agent_of(small_policy(tok), tok), cfg, checkpoint=tmp_path / "b.ckpt")
     resumed = finetune(agent_of(small_policy(tok), tok), cfg, checkpoint=tmp_path / "b.ckpt", resume=True)
@@ -171,10 +171,18 @@ def test_bad_configs_raise(tok):
         RLConfig(group_size=3, num_envs=16)
     with pytest.raises(ValueError, match="reward must be one of"):
         RLConfig(reward="shaped")
+    with pytest.raises(ValueError, match="lr must be > 0"):
+        RLConfig(lr=0.0)
     with pytest.raises(ValueError, match="num_tokens=4"):
         finetune(agent_of(small_policy(tok), tok), tiny_cfg(num_tokens=4))  # Bin has no prefixes
     with pytest.raises(ValueError, match="not all in the agent's task set"):
         finetune(agent_of(small_policy(tok), tok), tiny_cfg(), ["box-close"])
+
+
+def test_each_algorithm_gets_its_own_iteration_size_and_learning_rate_unless_given():
+    grpo, ppo = RLConfig(), RLConfig(algo="ppo")
+    assert (grpo.trajs_per_iter, grpo.lr) == (128, 5e-5) and (ppo.trajs_per_iter, ppo.lr) == (64, 1e-4)
+    assert (RLConfig(trajs_per_iter=32, lr=1e-3).trajs_per_iter, RLConfig(lr=1e-3).lr) == (32, 1e-3)
 
 
 def test_kl_penalty_and_critic():

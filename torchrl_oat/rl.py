@@ -76,6 +76,10 @@ from torchrl_oat.policy import PrefixActor
 from torchrl_oat.transforms import REWARDS
 
 ALGOS = ("grpo", "ppo")
+ALGO_DEFAULTS = {"grpo": {"trajs_per_iter": 128, "lr": 5e-5}, "ppo": {"trajs_per_iter": 64, "lr": 1e-4}}
+"""The iteration size and learning rate each algorithm gets when :class:`RLConfig` leaves them unset. GRPO
+drops every group whose members all succeed or all fail (about half of them on MetaWorld), so it needs more
+trajectories per update and smaller steps than PPO, whose critic gives every trajectory a signal."""
 RL_SEED = 2_000_003
 """Offset of the training-episode seed streams (evaluation uses ``EVAL_SEED``, demos the run seed)."""
 GROUP_KEY = keys.RESET_SEED
@@ -97,17 +101,17 @@ class RLConfig:
     """``G``, rollouts per initial state (GRPO; PPO uses independent envs)."""
     num_envs: int = 16
     """Envs stepped together (a multiple of ``group_size`` for GRPO)."""
-    trajs_per_iter: int = 64
-    """Complete trajectories collected per iteration."""
+    trajs_per_iter: int | None = None
+    """Complete trajectories collected per iteration (default: the algorithm's, :data:`ALGO_DEFAULTS`)."""
     epochs: int = 4
     """Passes over an iteration's decisions."""
     minibatch: int = 128
     """Decisions per gradient step."""
-    lr: float = 1e-4
-    """Adam learning rate of the policy."""
+    lr: float | None = None
+    """Adam learning rate of the policy (default: the algorithm's, :data:`ALGO_DEFAULTS`)."""
     stop_lr: float = 3e-3
     """Adam learning rate of a stop head (learned depth): a fresh linear map (``d`` weights and a bias) whose logit
-    would move by only ~0.1 in a thousand updates at the policy's rate."""
+    would move by only ~0.05–0.1 in a thousand updates at the policy's rate."""
     critic_lr: float = 3e-4
     """Adam learning rate of the critic (PPO)."""
     clip_low: float = 0.2
@@ -153,6 +157,11 @@ class RLConfig:
             raise ValueError(f"collector must be one of {', '.join(COLLECTORS)}, got {self.collector!r}")
         if self.reward not in REWARDS:
             raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {self.reward!r}")
+        for name, value in ALGO_DEFAULTS[self.algo].items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
+        if self.lr <= 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.algo == "grpo" and (self.group_size < 2 or self.num_envs % self.group_size):
             raise ValueError(f"GRPO needs group_size >= 2 dividing num_envs, got group_size={self.group_size}, "
                              f"num_envs={self.num_envs}")
@@ -276,8 +285,11 @@ def finetune(
     path = Path(checkpoint) if checkpoint is not None else None
     if resume and path is not None and path.exists():
         state = read_payload(path, CHECKPOINT_FORMAT, "RL checkpoint")
-        if run_fields(state["config"]) != run_fields(asdict(cfg)):
-            raise ValueError(f"{path} was written with another RL config; remove it or match the config")
+        was, now = run_fields(state["config"]), run_fields(asdict(cfg))
+        if was != now:
+            diff = ", ".join(f"{k}={was.get(k)!r} (now {now.get(k)!r})" for k in sorted(set(was) | set(now))
+                             if was.get(k) != now.get(k))
+            raise ValueError(f"{path} was written with another RL config: {diff}; remove it or match the config")
         if set(state["policy"]) != set(policy.state_dict()):
             raise ValueError(f"{path} holds a policy {'with' if 'stop_head.bias' in state['policy'] else 'without'} "
                              f"a stop head and this one is {'with' if policy.stop_head is not None else 'without'}: "
