@@ -30,7 +30,7 @@ from torchrl_oat.agent import ChunkAgent, TokenAgent
 from torchrl_oat.bc import TRAIN_DEFAULTS, train_policy
 from torchrl_oat.chunk_policy import ChunkPolicy
 from torchrl_oat.config import make_config, parse_fields
-from torchrl_oat.demos import generate_demos, load_demos, package_versions
+from torchrl_oat.demos import ensure_demos, load_demos, package_versions
 from torchrl_oat.device import module_device, use_bf16
 from torchrl_oat.envs import QUICK_MAX_STEPS
 from torchrl_oat.evaluation import evaluate_agent, latency_by_prefix
@@ -161,12 +161,13 @@ def main(args: Args) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     logger = get_logger(args.logger, logger_name=str(out / "logs"), experiment_name="bc_oat") if main_rank else None
 
-    # 1. demos (shared between runs; under torchrun rank 0 generates them and the others read them)
-    if main_rank and not (demos_dir / "meta.json").exists():
-        generate_demos(args.suite, args.tasks, episodes=args.demos_per_task, out=demos_dir, seed=args.seed,
-                       styles=args.demo_styles)
+    # 1. demos, shared between runs: the first run generates them (others started beside it wait for it); under
+    # torchrun rank 0 does, and the other ranks read them
+    demos = ensure_demos(args.suite, args.tasks, episodes=args.demos_per_task, out=demos_dir, seed=args.seed,
+                         styles=args.demo_styles) if main_rank else None
     distributed.barrier()
-    demos = load_demos(demos_dir)
+    if demos is None:
+        demos = load_demos(demos_dir)
     meta = demos.meta
     if meta.get("styles", 1) != args.demo_styles:
         raise SystemExit(f"{demos_dir} holds demos with {meta.get('styles', 1)} styles, not --demo-styles "

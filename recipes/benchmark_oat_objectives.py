@@ -29,7 +29,7 @@ import tyro
 
 from torchrl_oat import keys, metrics, report
 from torchrl_oat.config import parse_fields
-from torchrl_oat.demos import generate_demos, load_demos
+from torchrl_oat.demos import ensure_demos
 from torchrl_oat.device import use_bf16
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizer_training import BATCH_SIZE, suite_fields, train_config, train_tokenizer
@@ -172,8 +172,7 @@ def main(args: Args) -> dict:
         data_seed = seed if args.demos_seed is None else args.demos_seed
         tasks = args.tasks.replace(",", "+")
         demos_dir = Path(args.demos_root) / f"metaworld-{tasks}-{args.demos_per_task}-seed{data_seed}"
-        demos = load_demos(demos_dir) if (demos_dir / "meta.json").exists() else generate_demos(
-            "metaworld", args.tasks, episodes=args.demos_per_task, out=demos_dir, seed=data_seed)
+        demos = ensure_demos("metaworld", args.tasks, episodes=args.demos_per_task, out=demos_dir, seed=data_seed)
         windows = DemoWindows(demos, seed=data_seed)
         todo = any(not (out / f"{name}-seed{seed}{suffix}.json").exists() for name, _, _ in specs)
         cost = step_costs(specs, windows) if todo else {}

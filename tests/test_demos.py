@@ -121,3 +121,30 @@ def test_tasks_without_an_expert_are_refused_by_name_before_anything_is_written(
     with pytest.raises(ValueError, match=message):
         generate_demos(suite, tasks, episodes=1, out=tmp_path / "d", progress=False)
     assert not list(tmp_path.iterdir())
+
+
+def test_runs_sharing_a_demo_directory_generate_it_once(tmp_path, monkeypatch):
+    import threading
+    import time
+
+    from torchrl_oat import demos as demos_module
+
+    calls = []
+
+    def slow_generate(suite, tasks, *, episodes, out, **options):  # stands in for the expert rollouts
+        calls.append(out)
+        time.sleep(0.3)  # long enough for the other run to find no demos and wait on the lock
+        (out / "meta.json").parent.mkdir(parents=True)
+        (out / "meta.json").write_text("{}")
+        return "generated"
+
+    monkeypatch.setattr(demos_module, "generate_demos", slow_generate)
+    monkeypatch.setattr(demos_module, "load_demos", lambda path: "loaded")
+    got = []
+    runs = [threading.Thread(target=lambda: got.append(demos_module.ensure_demos(
+        "metaworld", "coffee-pull", episodes=1, out=tmp_path / "d"))) for _ in range(2)]
+    for run in runs:
+        run.start()
+    for run in runs:
+        run.join()
+    assert len(calls) == 1 and sorted(got) == ["generated", "loaded"]

@@ -7,6 +7,8 @@ Each row is one transition: ``observation``, ``task``, ``task_id``, ``reset_seed
 
 Writing is atomic and resumable: the run works in ``DIR.partial/`` (one finished shard per task, each written
 atomically), and only a complete run is renamed to ``DIR``; a killed run picks up its finished tasks again.
+:func:`ensure_demos` is what runs that share a demo directory call: the first generates it under a lock file
+(``DIR.lock``), the others wait and load it.
 
 Examples:
     >>> import tempfile, pathlib
@@ -31,6 +33,7 @@ from importlib import metadata
 from pathlib import Path
 
 import torch
+from filelock import FileLock
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from tqdm.auto import tqdm
@@ -230,6 +233,23 @@ def generate_demos(
     shutil.rmtree(partial / "shards")
     (partial / "config.json").unlink()
     return write_demos(data, meta, out, work_dir=partial)
+
+
+def ensure_demos(suite: str, tasks: str | Sequence[str], *, episodes: int, out: str | os.PathLike,
+                 **options) -> Demos:
+    """The demos in ``out``, generated first (:func:`generate_demos` with these arguments) if it holds none.
+
+    Runs that share a demo directory (two tokenizers trained side by side on one seed's demos) may call this
+    at once: generation happens under an exclusive lock on ``OUT.lock``, so one run generates and the others
+    wait, then load what it wrote. Existing demos are loaded as they are (their settings are in ``meta.json``).
+    """
+    out = Path(out)
+    if not (out / "meta.json").exists():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with FileLock(out.with_name(out.name + ".lock")):
+            if not (out / "meta.json").exists():  # no one generated them while this run waited
+                return generate_demos(suite, tasks, episodes=episodes, out=out, **options)
+    return load_demos(out)
 
 
 def write_demos(data: TensorDict, meta: dict, out: str | os.PathLike, *, work_dir: Path | None = None) -> Demos:
