@@ -38,7 +38,8 @@ from torchrl_oat.demos import load_demos
 from torchrl_oat.envs import DEFAULT_MAX_STEPS
 from torchrl_oat.evaluation import evaluate_agent
 from torchrl_oat.objectives import TokenPPOLoss
-from torchrl_oat.rl import ALGO_DEFAULTS, RLConfig, ppo_update, rollout_factories, trajectory_stats
+from torchrl_oat.rl import RLConfig, ppo_update, rollout_factories, trajectory_stats
+from torchrl_oat.rl_config import ALGO_DEFAULTS
 from torchrl_oat.tokenizers import load_tokenizer
 from torchrl_oat.windows import DemoWindows
 

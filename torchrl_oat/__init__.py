@@ -35,10 +35,11 @@ _EXPORTS = {
     "torchrl_oat.bc": ["train_policy"],
     # simulators, data, evaluation, RL
     "torchrl_oat.envs": ["make_env"],
-    "torchrl_oat.demos": ["generate_demos", "load_demos"],
+    "torchrl_oat.demos": ["ensure_demos", "generate_demos", "load_demos"],
     "torchrl_oat.windows": ["DemoWindows"],
     "torchrl_oat.evaluation": ["evaluate_agent"],
-    "torchrl_oat.rl": ["RLConfig", "finetune"],
+    "torchrl_oat.rl_config": ["RLConfig"],
+    "torchrl_oat.rl": ["finetune"],
     "torchrl_oat.stats": ["success_interval", "mean_interval"],
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}

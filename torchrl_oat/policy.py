@@ -15,11 +15,9 @@ Vocabulary: the tokenizer's ``V`` ids, plus an end-of-sequence id ``EOS = V`` fo
 tokenizers (FAST), plus ``BOS``, which is an input only — the head never scores it, so it is never emitted.
 A variable-length sequence ends at ``EOS``; the ids after it are written as the tokenizer's ``PAD`` (-1).
 
-Learned adaptive depth (``stop_lengths``): a stop head (a linear map of the decoder's state) gives, at each of
-the allowed prefix lengths ``i``, the probability ``σ(s_i)`` of stopping there instead of writing id ``i + 1``;
-a stopped row's later ids are ``PAD``. The stop decision's log-probability is part of the recorded per-token
-log-probabilities (at the first ``PAD``: ``log σ(s_i)``; on the next id when it goes on: ``log(1 - σ(s_i))`` plus
-the id's), and :meth:`TokenPolicy.get_dist` scores it the same way, so token-space RL trains when to stop
+Learned adaptive depth (``stop_lengths``): a :class:`~torchrl_oat.stop_head.StopHead` decides, at each allowed
+prefix length, whether to stop there (a stopped row's later ids are ``PAD``); its log-probability is part of the
+recorded per-token log-probabilities and of :meth:`TokenPolicy.get_dist`, so token-space RL trains when to stop
 with the ids. :meth:`TokenPolicy.with_stop_head` adds one to a trained policy.
 
 Under TorchRL's ``DETERMINISTIC`` / ``MODE`` exploration the policy takes the argmax; otherwise (``RANDOM``,
@@ -43,7 +41,6 @@ Examples:
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -61,6 +58,7 @@ from torchrl_oat.config import make_config
 from torchrl_oat.keys import DEPTH_KEY, PAD
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.obs_encoder import ObsEncoder
+from torchrl_oat.stop_head import StopHead
 from torchrl_oat.token_dist import TokenDist
 from torchrl_oat.transformer import Block, additive, block_causal_mask, ff_width
 from torchrl_oat.wrapper import Wrapper
@@ -179,16 +177,9 @@ class TokenPolicy(TensorDictModuleBase):
         # [K, K] additive: causal, or block-causal for BAR
         self.register_buffer("causal", additive(block_causal_mask(num_tokens, cfg.block_size)), persistent=False)
         self.stop_lengths = cfg.stop_lengths
-        self.stop_head = None
-        if self.stop_lengths:
-            self.stop_head = nn.Linear(width, 1)  # the stop logit s_i from position i's state
-            nn.init.zeros_(self.stop_head.weight)
-            p = cfg.stop_init
-            nn.init.constant_(self.stop_head.bias, math.log(p / (1 - p)) if p > 0 else float("-inf"))
+        self.stop_head = StopHead(width, num_tokens, self.stop_lengths, cfg.stop_init) if self.stop_lengths else None
+        if self.stop_head is not None:
             self.out_keys.append(DEPTH_KEY)
-        stop_at = torch.zeros(num_tokens, dtype=torch.bool)
-        stop_at[list(self.stop_lengths)] = True
-        self.register_buffer("stop_at", stop_at, persistent=False)  # [K]: positions where a row may stop
 
     # -- pieces --------------------------------------------------------------------------------------
     def _memory(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -242,19 +233,6 @@ class TokenPolicy(TensorDictModuleBase):
         ``("vla_action", "tokens")`` (or ``ids``), each position conditioned on the ids before it."""
         return self._head(self._hidden(td, ids))
 
-    def _stop_logit(self, x: torch.Tensor) -> torch.Tensor:
-        """Decoder states ``[..., d]`` → the stop logits ``s`` ``[...]`` (fp32)."""
-        return self.stop_head(self.norm(x)).squeeze(-1).float()
-
-    def _with_stop(self, logits: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """Per-position logits over the ids ``[*B, k, V_out]`` and the states ``[*B, k, d]`` → log-probabilities
-        over the ids and a last category, STOP ``[*B, k, V_out + 1]``: ``log σ(s)`` for STOP and
-        ``log(1 - σ(s))`` added to the ids' where a row may stop, STOP impossible elsewhere."""
-        s, at = self._stop_logit(x), self.stop_at[: logits.shape[-2]]
-        go = torch.where(at, F.logsigmoid(-s), 0.0)
-        halt = torch.where(at, F.logsigmoid(s), float("-inf"))
-        return torch.cat([logits.log_softmax(-1) + go[..., None], halt[..., None]], dim=-1)
-
     def logits(self, td: TensorDictBase, ids: torch.Tensor | None = None) -> torch.Tensor:
         """Teacher-forced logits as sampling sees them: temperature-scaled, ``-inf`` outside the top k."""
         return self._mask_top_k(self.teacher_forced(td, ids) / self.temperature)
@@ -273,7 +251,8 @@ class TokenPolicy(TensorDictModuleBase):
         raw = self._head(x).float() / self.temperature
         if self.stop_head is None:
             return TokenDist(self._mask_top_k(raw), self.eos, raw_logits=raw)
-        return TokenDist(self._with_stop(self._mask_top_k(raw), x), self.num_outputs, raw_logits=raw)
+        joint = self.stop_head.joint(self._mask_top_k(raw), self.stop_head.logit(self.norm(x)))
+        return TokenDist(joint, self.num_outputs, raw_logits=raw)
 
     # -- sampling ------------------------------------------------------------------------------------
     def _support(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -344,10 +323,10 @@ class TokenPolicy(TensorDictModuleBase):
                         break
             go = None  # log(1 - σ(s)) of the rows that may stop here
             if self.stop_head is not None and i in self.stop_lengths:
-                s = self._stop_logit(x[:, -n])  # [B]: position i's state
-                halt = self._halt(s, greedy) & ~ended
-                logps[:, i] = torch.where(halt, F.logsigmoid(s), 0.0)  # the first PAD carries the stop
-                go, ended = F.logsigmoid(-s), ended | halt
+                halt, stop_logp, go = self.stop_head.decide(self.stop_head.logit(self.norm(x[:, -n])), greedy)
+                halt = halt & ~ended  # position i's state decides
+                logps[:, i] = torch.where(halt, stop_logp, 0.0)  # the first PAD carries the stop
+                ended = ended | halt
                 if ended.all():
                     break
             tok, logp = self._pick(support, index, greedy)  # [B, n]
@@ -368,16 +347,6 @@ class TokenPolicy(TensorDictModuleBase):
         if self.eos is not None:
             ids = ids.masked_fill(ids == self.eos, PAD)  # the tokenizer's own end marker
         return ids, logps
-
-    @staticmethod
-    def _halt(s: torch.Tensor, greedy: bool) -> torch.Tensor:
-        """Stop logits ``[B]`` → the rows that stop: ``σ(s) > 1/2`` (greedy), else a Bernoulli draw — skipped
-        (no random numbers used) where no row can stop, so a never-stopping head leaves the ids' draws as they are."""
-        if greedy:
-            return s > 0
-        if torch.isneginf(s).all():
-            return torch.zeros_like(s, dtype=torch.bool)
-        return torch.rand_like(s) < torch.sigmoid(s)
 
     def forward(self, tensordict: TensorDictBase, num_tokens: int | None = None) -> TensorDictBase:
         """Write ids, per-token log-probs and their sum for the observations in ``tensordict``.
