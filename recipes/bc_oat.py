@@ -33,7 +33,8 @@ from torchrl_oat.config import make_config, parse_fields
 from torchrl_oat.demos import ensure_demos, load_demos, package_versions
 from torchrl_oat.device import module_device, use_bf16
 from torchrl_oat.envs import QUICK_MAX_STEPS
-from torchrl_oat.evaluation import evaluate_agent, latency_by_prefix
+from torchrl_oat.evaluation import evaluate_agent
+from torchrl_oat.latency import latency_by_prefix
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.open_loop import open_loop_error
 from torchrl_oat.policy import TokenPolicy, TokenPolicyConfig

@@ -37,7 +37,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_oat import keys, report
 from torchrl_oat.agent import TokenAgent, load_agent
 from torchrl_oat.depth import ConfidenceRule, DepthRule, RefinementRule
-from torchrl_oat.evaluation import evaluate_agent, mean_decision_latency
+from torchrl_oat.evaluation import evaluate_agent
+from torchrl_oat.latency import mean_decision_latency
 from torchrl_oat.stats import counts_from_eval, success_interval
 
 

@@ -23,7 +23,7 @@ from tensordict import TensorDict
 from torchrl_oat import keys, report
 from torchrl_oat.agent import TokenAgent, load_agent
 from torchrl_oat.envs import resolve_tasks
-from torchrl_oat.evaluation import latency_by_prefix
+from torchrl_oat.latency import latency_by_prefix
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.tokenizers.factory import build_tokenizer

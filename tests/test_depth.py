@@ -12,7 +12,8 @@ from torchrl_oat import keys
 from torchrl_oat.agent import ChunkAgent, TokenAgent
 from torchrl_oat.chunk_policy import ChunkPolicy
 from torchrl_oat.depth import DEPTH_KEY, AdaptiveActor, ConfidenceRule, RefinementRule, default_lengths
-from torchrl_oat.evaluation import decision_latency, evaluate_agent
+from torchrl_oat.evaluation import evaluate_agent
+from torchrl_oat.latency import decision_latency
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.policy import LOG_PROB_KEY, PAD, TokenPolicy
 from torchrl_oat.tokenizers import BinTokenizer, OATTokenizer

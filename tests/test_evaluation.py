@@ -9,7 +9,8 @@ from torchrl_oat import keys
 from torchrl_oat.agent import ChunkAgent, TokenAgent
 from torchrl_oat.chunk_policy import ChunkPolicy
 from torchrl_oat.envs import make_env
-from torchrl_oat.evaluation import decision_latency, evaluate_agent, make_eval_env
+from torchrl_oat.evaluation import evaluate_agent, make_eval_env
+from torchrl_oat.latency import decision_latency
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.tokenizers import BinTokenizer
