@@ -41,7 +41,8 @@ from torchrl_oat.training import TrainConfig, ema_model, fit
 from torchrl_oat.transforms import OATTokenize
 from torchrl_oat.windows import DemoWindows, sample_buffer
 
-TRAIN_DEFAULTS: dict[str, Any] = {"steps": 1500, "lr": 1e-3, "warmup": 100, "weight_decay": 1e-4}
+# 3,000 steps: closed-loop success keeps rising after the held-out ids' cross-entropy turns up (~1,500 steps)
+TRAIN_DEFAULTS: dict[str, Any] = {"steps": 3000, "lr": 1e-3, "warmup": 100, "weight_decay": 1e-4}
 BATCH_SIZE = 256
 ENCODE_BATCH = 4096
 
