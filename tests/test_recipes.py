@@ -337,8 +337,9 @@ def test_benchmark_oat_objectives_recipe(tmp_path):
     assert runs["f1", 0]["model"]["nested_loss"] == "full+one" and runs["f1", 0]["train"]["lr"] == 1e-3
     assert runs["f1", 0]["train"]["batch_size"] == 16 and "batch_size" not in runs["f1", 0]["model"]
     assert runs["x", 1]["kind"] == "oatx" and len(runs["x", 1]["position_entropy"]) == 8
-    assert {r["demos_seed"] for r in summary["runs"]} == {0} and [p.name for p in (tmp_path / "demos").iterdir()] == [
-        "metaworld-coffee-pull-2-seed0"], "both seeds train on seed 0's demos"
+    demo_dirs = [p.name for p in (tmp_path / "demos").iterdir() if p.is_dir()]  # (beside each, its .lock file)
+    assert {r["demos_seed"] for r in summary["runs"]} == {0} and demo_dirs == ["metaworld-coffee-pull-2-seed0"], (
+        "both seeds train on seed 0's demos")
     assert runs["x", 0]["val_mse_by_prefix"] != runs["x", 1]["val_mse_by_prefix"], "the seeds still differ"
     assert load_tokenizer(out / "f1-seed1-demos0.pt").config["nested_loss"] == "full+one"
     assert summary["machine"]["cpu"] and "| f1 | 2 |" in printed and (out / "results.md").exists()
