@@ -37,7 +37,8 @@ from torchrl_oat.evaluation import evaluate_agent
 from torchrl_oat.latency import latency_by_prefix
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.open_loop import open_loop_error
-from torchrl_oat.policy import TokenPolicy, TokenPolicyConfig
+from torchrl_oat.policy import TokenPolicy
+from torchrl_oat.policy_config import TokenPolicyConfig
 from torchrl_oat.tokenizer_training import quick_fields, train_config, train_tokenizer
 from torchrl_oat.tokenizers import REGISTRY, load_tokenizer
 from torchrl_oat.tokenizers.factory import KINDS

@@ -465,7 +465,8 @@ def test_attention_slot_masking_decodes_a_prefix_from_its_slots_alone():
 def test_configs_are_dataclasses_whose_defaults_are_the_cpu_defaults(tmp_path):
     from dataclasses import asdict
 
-    from torchrl_oat.policy import TokenPolicy, TokenPolicyConfig
+    from torchrl_oat.policy import TokenPolicy
+    from torchrl_oat.policy_config import TokenPolicyConfig
     from torchrl_oat.tokenizers.oat import OAT_REFERENCE, OATConfig
 
     norm = ActionNormalizer(-torch.ones(4), torch.ones(4))

@@ -27,6 +27,7 @@ _EXPORTS = {
     # a trained agent (one file), policies, losses, training
     "torchrl_oat.agent": ["TokenAgent", "ChunkAgent", "load_agent"],
     "torchrl_oat.policy": ["TokenPolicy", "PrefixActor"],
+    "torchrl_oat.policy_config": ["TokenPolicyConfig"],
     "torchrl_oat.depth": ["AdaptiveActor", "ConfidenceRule", "RefinementRule"],
     "torchrl_oat.chunk_policy": ["ChunkPolicy"],
     "torchrl_oat.objectives": ["TokenBCLoss", "TokenPPOLoss"],

@@ -35,7 +35,8 @@ from torchrl_oat.chunk_policy import NORMALIZED_CHUNK_KEY, ChunkPolicy
 from torchrl_oat.device import module_device, resolve_device
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.objectives import TokenBCLoss, code_kernel
-from torchrl_oat.policy import TokenPolicy, TokenPolicyConfig
+from torchrl_oat.policy import TokenPolicy
+from torchrl_oat.policy_config import TokenPolicyConfig
 from torchrl_oat.tokenizers.base import ChunkTokenizer
 from torchrl_oat.training import TrainConfig, ema_model, fit
 from torchrl_oat.transforms import OATTokenize

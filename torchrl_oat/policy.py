@@ -22,7 +22,7 @@ with the ids. :meth:`TokenPolicy.with_stop_head` adds one to a trained policy.
 
 Under TorchRL's ``DETERMINISTIC`` / ``MODE`` exploration the policy takes the argmax; otherwise (``RANDOM``,
 or nothing set) it samples from ``softmax(logits / temperature)`` restricted to the ``top_k`` best ids, as
-the paper does. :meth:`TokenPolicy.get_dist` gives the teacher-forced distribution over stored ids with
+the paper does (:class:`~torchrl_oat.top_k.TopKSampling`). :meth:`TokenPolicy.get_dist` gives the teacher-forced distribution over stored ids with
 the same temperature and top-k, so its log-prob of sampled ids equals the one recorded at sampling.
 
 Examples:
@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 
 import torch
 import torch.nn.functional as F
@@ -58,8 +58,10 @@ from torchrl_oat.config import make_config
 from torchrl_oat.keys import DEPTH_KEY, PAD
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.obs_encoder import ObsEncoder
+from torchrl_oat.policy_config import TokenPolicyConfig
 from torchrl_oat.stop_head import StopHead
 from torchrl_oat.token_dist import TokenDist
+from torchrl_oat.top_k import TopKSampling
 from torchrl_oat.transformer import Block, additive, block_causal_mask, ff_width
 from torchrl_oat.wrapper import Wrapper
 
@@ -71,45 +73,6 @@ StopRule = Callable[[int, torch.Tensor, torch.Tensor], "torch.Tensor | None"]
 """``stop(i, ids [B, i], next_logp [B, n, V']) -> ended rows [B] | None`` (see :meth:`TokenPolicy.sample`)."""
 FILE_FORMAT = "torchrl_oat.policy/2"
 """Version 2: the decoder is the package's :class:`~torchrl_oat.transformer.Block` (version 1 files do not load)."""
-
-
-@dataclass(frozen=True)
-class TokenPolicyConfig:
-    """The token policy's hyper-parameters; the defaults are the CPU defaults the recipes use: the paper's shape
-    (4 layers, 4 heads, a tied head) at width 128, because a decision at batch 1 is latency-bound by per-op
-    overhead and by weights leaving the cache (width 256 fp32 GEMVs stream 14 MB per token on a 2-core CPU)."""
-
-    width: int = 128
-    """Decoder width ``d``."""
-    depth: int = 4
-    """Decoder layers."""
-    heads: int = 4
-    """Attention heads."""
-    dropout: float = 0.0
-    """Residual dropout in training (one draw per token row)."""
-    temperature: float = 1.0
-    """Sampling temperature."""
-    top_k: int = 10
-    """Sample among the ``top_k`` best ids (0: the whole vocabulary)."""
-    block_size: int = 1
-    """``b``: ids predicted per forward pass (BAR); divides ``K``; 1 for variable-length tokenizers."""
-    stop_lengths: tuple[int, ...] = ()
-    """Learned adaptive depth: the prefix lengths after which the policy may stop (each in ``[1, K)`` and a
-    multiple of ``b``; a stop head decides); ``()``: no stop head, every decision writes its ``k`` ids."""
-    stop_init: float = 0.0
-    """The fresh stop head's probability of stopping at each of those lengths, for every observation (its weights
-    start at 0); 0 never stops: the policy then decides exactly as without the head."""
-
-    def __post_init__(self):
-        object.__setattr__(self, "stop_lengths", tuple(sorted({int(i) for i in self.stop_lengths})))
-        if not 0.0 <= self.stop_init < 1.0:
-            raise ValueError(f"stop_init must lie in [0, 1), got {self.stop_init}")
-        if self.block_size < 1:
-            raise ValueError(f"block_size must be >= 1, got {self.block_size}")
-        if self.temperature <= 0:
-            raise ValueError(f"temperature must be > 0, got {self.temperature}")
-        if self.width % self.heads:
-            raise ValueError(f"width {self.width} is not divisible by {self.heads} heads")
 
 
 class TokenPolicy(TensorDictModuleBase):
@@ -139,15 +102,15 @@ class TokenPolicy(TensorDictModuleBase):
                  config: TokenPolicyConfig | None = None, **fields):
         super().__init__()
         cfg = make_config(TokenPolicyConfig, config, fields, "TokenPolicy")
-        width, depth, heads, dropout, temperature, top_k = (cfg.width, cfg.depth, cfg.heads, cfg.dropout,
-                                                            cfg.temperature, cfg.top_k)
+        width, depth, heads, dropout = cfg.width, cfg.depth, cfg.heads, cfg.dropout
         self.config = {"obs_dim": obs_dim, "num_tasks": num_tasks, "vocab_size": vocab_size,
                        "num_tokens": num_tokens, "variable_length": variable_length, "obs_horizon": obs_horizon,
                        **asdict(cfg)}
         """The sizes and :class:`TokenPolicyConfig`'s fields (saved with the weights)."""
         self.in_keys = [keys.OBS_HISTORY, keys.TASK]
         self.out_keys = [keys.ACTION_TOKENS_KEY, TOKEN_LOG_PROB_KEY, LOG_PROB_KEY]
-        self.num_tokens, self.obs_horizon, self.temperature, self.top_k = num_tokens, obs_horizon, temperature, top_k
+        self.num_tokens, self.obs_horizon = num_tokens, obs_horizon
+        self.temperature, self.top_k = cfg.temperature, cfg.top_k
         self.block_size = cfg.block_size
         if num_tokens % cfg.block_size:
             raise ValueError(f"block_size {cfg.block_size} does not divide num_tokens {num_tokens}")
@@ -163,6 +126,7 @@ class TokenPolicy(TensorDictModuleBase):
         self.eos = vocab_size if variable_length else None
         self.num_outputs = vocab_size + int(variable_length)  # ids the head scores
         self.bos = self.num_outputs  # input only
+        self.sampling = TopKSampling(cfg.temperature, cfg.top_k, self.num_outputs)
         normalizer = obs_normalizer or ActionNormalizer(-torch.ones(obs_dim), torch.ones(obs_dim))
         self.encoder = ObsEncoder(normalizer, num_tasks, obs_horizon, width)
         self.embed = nn.Embedding(self.num_outputs + 1, width)
@@ -199,17 +163,6 @@ class TokenPolicy(TensorDictModuleBase):
         ``head``: its first ``V_out`` rows, if sliced already)."""
         return F.linear(self.norm(x), self.embed.weight[: self.num_outputs] if head is None else head)
 
-    def _logits(self, x: torch.Tensor, head: torch.Tensor | None = None) -> torch.Tensor:
-        """Final hidden states ``[B, T, d]`` → temperature-scaled logits ``[B, T, V_out]``."""
-        logits = self._head(x, head)
-        return logits if self.temperature == 1.0 else logits / self.temperature
-
-    def _truncate(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The ``top_k`` best logits and their ids (``None``: the whole vocabulary)."""
-        if 0 < self.top_k < self.num_outputs:
-            return logits.topk(self.top_k, dim=-1)
-        return logits, None
-
     def _inputs(self, ids: torch.Tensor) -> torch.Tensor:
         """Stored ids ``[B, k]`` → decoder inputs ``[BOS x b, t1 .. t_{k-b}]`` ``[B, k]`` (PAD read as EOS)."""
         ids = torch.where(ids == PAD, self.eos if self.eos is not None else 0, ids)
@@ -235,13 +188,7 @@ class TokenPolicy(TensorDictModuleBase):
 
     def logits(self, td: TensorDictBase, ids: torch.Tensor | None = None) -> torch.Tensor:
         """Teacher-forced logits as sampling sees them: temperature-scaled, ``-inf`` outside the top k."""
-        return self._mask_top_k(self.teacher_forced(td, ids) / self.temperature)
-
-    def _mask_top_k(self, logits: torch.Tensor) -> torch.Tensor:
-        values, index = self._truncate(logits)
-        if index is None:
-            return logits
-        return torch.full_like(logits, float("-inf")).scatter(-1, index, values)
+        return self.sampling.mask(self.teacher_forced(td, ids) / self.temperature)
 
     def get_dist(self, td: TensorDictBase) -> TokenDist:
         """The teacher-forced distribution over the stored ids (one categorical per position, fp32), with the
@@ -250,27 +197,11 @@ class TokenPolicy(TensorDictModuleBase):
         x = self._hidden(td)
         raw = self._head(x).float() / self.temperature
         if self.stop_head is None:
-            return TokenDist(self._mask_top_k(raw), self.eos, raw_logits=raw)
-        joint = self.stop_head.joint(self._mask_top_k(raw), self.stop_head.logit(self.norm(x)))
+            return TokenDist(self.sampling.mask(raw), self.eos, raw_logits=raw)
+        joint = self.stop_head.joint(self.sampling.mask(raw), self.stop_head.logit(self.norm(x)))
         return TokenDist(joint, self.num_outputs, raw_logits=raw)
 
     # -- sampling ------------------------------------------------------------------------------------
-    def _support(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Temperature-scaled logits ``[B, n, V_out]`` → what sampling draws from: log-probabilities over the
-        top-k support ``[B, n, V']`` and the support's ids (``None``: the whole vocabulary)."""
-        values, index = self._truncate(logits.float())
-        return values.log_softmax(-1), index
-
-    @staticmethod
-    def _pick(logp: torch.Tensor, index: torch.Tensor | None, greedy: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        """Log-probabilities over the support ``[B, n, V']`` → (ids ``[B, n]``, their log-probabilities ``[B, n]``)."""
-        if greedy:
-            choice = logp.argmax(-1, keepdim=True)  # [B, n, 1]
-        else:
-            choice = torch.multinomial(logp.exp().flatten(0, -2), 1).view(*logp.shape[:-1], 1)
-        ids = choice if index is None else index.gather(-1, choice)
-        return ids.squeeze(-1), logp.gather(-1, choice).squeeze(-1)
-
     @torch.no_grad()
     def sample(self, td: TensorDictBase, num_tokens: int | None = None, *, greedy: bool | None = None,
                use_cache: bool = True, stop: StopRule | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -314,7 +245,8 @@ class TokenPolicy(TensorDictModuleBase):
                 x = self.embed(self._inputs(ids[:, : i + n].clamp_min(0))) + self.pos[: i + n]  # [B, i + n, d]
                 for j, block in enumerate(self.blocks):
                     x = block(x, mask=self.causal[: i + n, : i + n], context_kv=(mk[j], mv[j]))
-            support, index = self._support(self._logits(x[:, -n:], head))  # [B, n, V']
+            logits = self.sampling.scale(self._head(x[:, -n:], head))  # [B, n, V_out]
+            support, index = self.sampling.support(logits)  # [B, n, V']
             if stop is not None and i > 0:
                 rows = stop(i, ids[:, :i], support)
                 if rows is not None:
@@ -329,7 +261,7 @@ class TokenPolicy(TensorDictModuleBase):
                 ended = ended | halt
                 if ended.all():
                     break
-            tok, logp = self._pick(support, index, greedy)  # [B, n]
+            tok, logp = self.sampling.pick(support, index, greedy)  # [B, n]
             if go is not None:
                 logp[:, 0] += go
             if not ragged:  # fixed length: no sequence ends early

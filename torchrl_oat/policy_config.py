@@ -1,0 +1,53 @@
+"""``TokenPolicyConfig``: the token policy's hyper-parameters (:class:`~torchrl_oat.policy.TokenPolicy`).
+
+Examples:
+    >>> TokenPolicyConfig().width, TokenPolicyConfig(stop_lengths=(4, 2, 2)).stop_lengths
+    (128, (2, 4))
+    >>> TokenPolicyConfig(width=100, heads=3)
+    Traceback (most recent call last):
+    ...
+    ValueError: width 100 is not divisible by 3 heads
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class TokenPolicyConfig:
+    """The token policy's hyper-parameters; the defaults are the CPU defaults the recipes use: the paper's shape
+    (4 layers, 4 heads, a tied head) at width 128, because a decision at batch 1 is latency-bound by per-op
+    overhead and by weights leaving the cache (width 256 fp32 GEMVs stream 14 MB per token on a 2-core CPU)."""
+
+    width: int = 128
+    """Decoder width ``d``."""
+    depth: int = 4
+    """Decoder layers."""
+    heads: int = 4
+    """Attention heads."""
+    dropout: float = 0.0
+    """Residual dropout in training (one draw per token row)."""
+    temperature: float = 1.0
+    """Sampling temperature."""
+    top_k: int = 10
+    """Sample among the ``top_k`` best ids (0: the whole vocabulary)."""
+    block_size: int = 1
+    """``b``: ids predicted per forward pass (BAR); divides ``K``; 1 for variable-length tokenizers."""
+    stop_lengths: tuple[int, ...] = ()
+    """Learned adaptive depth: the prefix lengths after which the policy may stop (each in ``[1, K)`` and a
+    multiple of ``b``; a stop head decides); ``()``: no stop head, every decision writes its ``k`` ids."""
+    stop_init: float = 0.0
+    """The fresh stop head's probability of stopping at each of those lengths, for every observation (its weights
+    start at 0); 0 never stops: the policy then decides exactly as without the head."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "stop_lengths", tuple(sorted({int(i) for i in self.stop_lengths})))
+        if not 0.0 <= self.stop_init < 1.0:
+            raise ValueError(f"stop_init must lie in [0, 1), got {self.stop_init}")
+        if self.block_size < 1:
+            raise ValueError(f"block_size must be >= 1, got {self.block_size}")
+        if self.temperature <= 0:
+            raise ValueError(f"temperature must be > 0, got {self.temperature}")
+        if self.width % self.heads:
+            raise ValueError(f"width {self.width} is not divisible by {self.heads} heads")
