@@ -7,6 +7,7 @@ import importlib.util
 import io
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -352,14 +353,16 @@ def test_benchmark_oat_objectives_rejects_bad_variants(tmp_path):
     assert "is not field=value" in refusal("benchmark_oat_objectives", "--variants", "a:lr", "--out", str(tmp_path))
 
 
-def test_benchmark_bc_quick_end_to_end(tmp_path):
-    """oat, none and none@wall on one seed, run; a second seed's runs (copies, to keep the test short) join the
-    aggregate: a row per (method, k), every interval holds its mean, the wall-matched baseline got OAT's
-    training seconds in steps, and a rerun trains nothing."""
+def test_benchmark_bc_quick_end_to_end(bc_quick_run, tmp_path):
+    """oat (the quick bc_oat run, which the benchmark finds finished), none and none@wall on one seed; a second
+    seed's runs (copies, to keep the test short) join the aggregate: a row per (method, k), every interval holds
+    its mean, the wall-matched baseline got OAT's training seconds in steps, and a rerun trains nothing."""
     out, docs, demos = tmp_path / "bench", tmp_path / "docs" / "mt4", str(tmp_path / "demos")
     common = ("recipes/benchmark_bc.py", "--quick", "--tokenizers", "none@wall", "--out", str(out),
               "--demos-root", demos)
-    run(*common, "--seeds", "0")
+    shutil.copytree(bc_quick_run[0], out / "oat-seed0")  # bc_oat --quick, seed 0: the run the benchmark makes
+    printed = run(*common, "--seeds", "0")
+    assert "== oat seed 0: done" in printed and "== none seed 0:" in printed
     oat, plain, wall = (json.loads((out / f"{m}-seed0" / "results.json").read_text())
                         for m in ("oat", "none", "none-wall"))
     per_step = plain["train_seconds"]["policy"] / plain["policy_steps"]
