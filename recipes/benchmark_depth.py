@@ -9,7 +9,8 @@ For each trained OAT run (a ``bc_oat.py`` directory or agent file) every configu
 ``--prefixes``, :class:`~torchrl_oat.depth.ConfidenceRule` at each ``--confidence`` threshold and
 :class:`~torchrl_oat.depth.RefinementRule` at each ``--refinement`` threshold, and with ``--learned`` the run's
 fine-tuned policy with a learned stop head (``rl_finetune.py --adaptive-depth``) — is evaluated on the same fixed
-episodes (the run's seed; ``--episodes`` per task) and its batch-1 decision latency is timed on the same
+episodes (the run's seed; ``--episodes`` per task; a fixed ``k`` the ``bc_oat.py`` run evaluated on those
+episodes already is read from its ``eval/k<k>.json``) and its batch-1 decision latency is timed on the same
 observations (``--latency-obs`` states visited by the run's own ``k = K`` policy, round-robin over the
 configurations, one torch thread). Each (run, configuration) evaluation is written to
 ``<out>/<run>/<config>.json`` and skipped when there, so an interrupted benchmark resumes.
@@ -92,6 +93,19 @@ def visited_observations(agent: TokenAgent, count: int, seed: int) -> TensorDict
     return torch.cat(rows)[:count].clone()
 
 
+def run_evaluation(args: Args, path: str, k: int) -> dict | None:
+    """The ``bc_oat.py`` run's own evaluation at fixed prefix ``k`` when it is the one this benchmark would make
+    (same episodes per task, sampled ids, the task's own episode length), else ``None``."""
+    run = Path(path)
+    file, results = run / "eval" / f"k{k}.json", run / "results.json"
+    if not (run.is_dir() and file.exists() and results.exists()):
+        return None
+    config = json.loads(results.read_text()).get("config", {})
+    same = (config.get("eval_episodes") == args.episodes and not config.get("greedy", False)
+            and config.get("max_steps") is None and not config.get("quick", False) and not args.quick)
+    return json.loads(file.read_text()) if same else None
+
+
 def evaluate_run(args: Args, path: str, out: Path, learned: str | None = None) -> dict:
     """Every configuration of one run (and its learned-stop agent): its evaluation (cached per configuration)
     and latencies."""
@@ -112,6 +126,12 @@ def evaluate_run(args: Args, path: str, out: Path, learned: str | None = None) -
         file = out / f"{name}.json"
         if file.exists():
             results[name] = json.loads(file.read_text())
+            continue
+        own = run_evaluation(args, path, how) if who is agent and not isinstance(how, DepthRule) else None
+        if own is not None:  # bc_oat evaluated this prefix on these episodes already
+            report.write_json(file, own)
+            results[name] = own
+            print(f"  {name}: success {own['success']:.3f} (the run's own evaluation)", flush=True)
             continue
         rule = how if isinstance(how, DepthRule) else None
         r = evaluate_agent(who, prefix=None if rule else how, depth=rule, episodes_per_task=args.episodes,

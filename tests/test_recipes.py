@@ -422,6 +422,23 @@ def test_benchmark_depth_quick(bc_quick_run, tmp_path):
     assert "confidence0.9: success" not in again, "every evaluation was cached"
 
 
+def test_benchmark_depth_reads_the_runs_own_fixed_prefix_evaluations(tmp_path):
+    """A fixed k that bc_oat evaluated on the benchmark's episodes is read, not evaluated again; any other
+    evaluation setting (episodes, greedy, a step cap, a quick run) is not taken for it."""
+    depth = recipe("benchmark_depth")
+    run_dir = tmp_path / "run"
+    (run_dir / "eval").mkdir(parents=True)
+    (run_dir / "eval" / "k2.json").write_text(json.dumps({"success": 0.25}))
+    config = {"eval_episodes": 50, "greedy": False, "max_steps": None, "quick": False}
+    args = depth.Args(runs=[str(run_dir)])
+    for differs, expected in (({}, {"success": 0.25}), ({"eval_episodes": 20}, None), ({"greedy": True}, None),
+                              ({"max_steps": 100}, None), ({"quick": True}, None)):
+        (run_dir / "results.json").write_text(json.dumps({"config": config | differs}))
+        assert depth.run_evaluation(args, str(run_dir), 2) == expected, differs
+    assert depth.run_evaluation(args, str(run_dir), 4) is None, "k = 4 was not evaluated"
+    assert depth.run_evaluation(args, str(run_dir / "agent.pt"), 2) is None, "an agent file has no evaluations"
+
+
 def test_rl_finetune_learns_depth_and_benchmark_depth_adds_it(bc_quick_run, tmp_path):
     """--adaptive-depth: a stop head on the BC policy, trained under a token cost; the tuned agent reloads with
     it and is one more point of the depth benchmark (evaluated and timed on top of the cached ones)."""

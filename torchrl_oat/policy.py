@@ -22,8 +22,9 @@ with the ids. :meth:`TokenPolicy.with_stop_head` adds one to a trained policy.
 
 Under TorchRL's ``DETERMINISTIC`` / ``MODE`` exploration the policy takes the argmax; otherwise (``RANDOM``,
 or nothing set) it samples from ``softmax(logits / temperature)`` restricted to the ``top_k`` best ids, as
-the paper does (:class:`~torchrl_oat.top_k.TopKSampling`). :meth:`TokenPolicy.get_dist` gives the teacher-forced distribution over stored ids with
-the same temperature and top-k, so its log-prob of sampled ids equals the one recorded at sampling.
+the paper does (:class:`~torchrl_oat.top_k.TopKSampling`). :meth:`TokenPolicy.get_dist` gives the
+teacher-forced distribution over stored ids with the same temperature and top-k, so its log-prob of sampled
+ids equals the one recorded at sampling.
 
 Examples:
     >>> import torch
