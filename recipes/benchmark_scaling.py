@@ -66,6 +66,8 @@ class Args:
     """Evaluation episodes per task."""
     eval_envs: int = 8
     """Evaluation envs (bc_oat.py's default)."""
+    eval_prefixes: tuple[int, ...] = (1, 2, 4, 8)
+    """Prefixes the evaluation part evaluates, one after another (bc_oat.py's default)."""
     demos: str = "runs/demos/metaworld-mt4-50-seed0"
     """Demos for the ddp part."""
     tokenizer: str = "oat"
@@ -125,12 +127,24 @@ def update_time(agent, args: Args) -> dict:
             "updates": figures["updates"], "seconds_per_decision": seconds / batch.numel()}
 
 
-def eval_time(agent, engine: str, workers: int, args: Args) -> dict:
-    result = evaluate_agent(agent, episodes_per_task=args.eval_episodes, num_envs=args.eval_envs, collector=engine,
-                            workers=workers, max_steps=args.max_steps, progress=False)
-    return {"engine": engine, "workers": workers, "episodes": result["episodes"], "seconds": result["seconds"],
-            "env_steps": result["env_steps"], "success": result["success"],
-            "steps_per_s": result["env_steps"] / result["seconds"]}
+def eval_time(agent, engine: str, workers: int, args: Args, out: Path) -> dict:
+    """``evaluate_agent`` at each of ``--eval-prefixes`` one after another, as ``bc_oat.py`` runs them (cached per
+    engine and worker count in ``<out>/eval/``, so an interrupted benchmark resumes)."""
+    path = out / "eval" / f"{engine}-{workers}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    by_prefix = {}
+    for k in args.eval_prefixes:
+        r = evaluate_agent(agent, prefix=k, episodes_per_task=args.eval_episodes, num_envs=args.eval_envs,
+                           collector=engine, workers=workers, max_steps=args.max_steps, progress=False)
+        by_prefix[str(k)] = {"seconds": r["seconds"], "env_steps": r["env_steps"], "success": r["success"],
+                             "episodes": r["episodes"]}
+    seconds = sum(r["seconds"] for r in by_prefix.values())
+    steps = sum(r["env_steps"] for r in by_prefix.values())
+    row = {"engine": engine, "workers": workers, "episodes": next(iter(by_prefix.values()))["episodes"],
+           "seconds": seconds, "env_steps": steps, "steps_per_s": steps / seconds, "by_prefix": by_prefix}
+    report.write_json(path, row)
+    return row
 
 
 def ddp_runs(args: Args, out: Path) -> list[dict]:
@@ -166,9 +180,12 @@ def table(results: dict) -> str:
                   for r in results["collect"]]
         lines.append("")
     if "eval" in results:
-        lines += ["| engine | workers | episodes | wall s | steps/s |", "|---|---|---|---|---|"]
-        lines += [f"| {r['engine']} | {r['workers']} | {r['episodes']} | {r['seconds']:.1f} | "
-                  f"{r['steps_per_s']:.0f} |" for r in results["eval"]]
+        ks = list(results["eval"][0]["by_prefix"]) if results["eval"] else []
+        lines += [f"| engine | workers | episodes per k | wall s, k = {' / '.join(ks)} | wall s, all | steps/s |",
+                  "|---|---|---|---|---|---|"]
+        lines += [f"| {r['engine']} | {r['workers']} | {r['episodes']} | "
+                  + " / ".join(f"{p['seconds']:.1f}" for p in r["by_prefix"].values())
+                  + f" | {r['seconds']:.1f} | {r['steps_per_s']:.0f} |" for r in results["eval"]]
         lines.append("")
     if "update" in results:
         u = results["update"]
@@ -185,7 +202,7 @@ def table(results: dict) -> str:
 def main(args: Args) -> dict:
     if args.quick:
         args.workers, args.batches, args.num_envs, args.group_size, args.max_steps = (2,), 1, 4, 2, 24
-        args.eval_episodes, args.eval_envs, args.ddp_steps, args.seeds = 1, 4, 5, (0,)
+        args.eval_episodes, args.eval_envs, args.eval_prefixes, args.ddp_steps, args.seeds = 1, 4, (1, 8), 5, (0,)
     unknown = set(args.parts) - {"collect", "eval", "update", "ddp"}
     if unknown:
         raise SystemExit(f"--parts: unknown {sorted(unknown)} (collect, eval, update, ddp)")
@@ -204,7 +221,7 @@ def main(args: Args) -> dict:
         if part == "collect":
             results[part] = [collect_rate(agent, e, w, args) for e, w in configs]
         elif part == "eval":
-            results[part] = [eval_time(agent, e, w, args) for e, w in configs]
+            results[part] = [eval_time(agent, e, w, args, out) for e, w in configs]
         elif part == "update":
             results[part] = update_time(agent, args)
         else:

@@ -212,12 +212,17 @@ def test_rl_finetune_quick(bc_quick_run, tmp_path):
 
 def test_the_scaling_benchmark_quick(bc_quick_run, tmp_path):
     run_dir, _ = bc_quick_run
+    out = tmp_path / "scaling"
     printed = run("recipes/benchmark_scaling.py", "--agent", str(run_dir), "--quick", "--parts", "collect", "update",
-                  "--engines", "multiproc", "--out", str(tmp_path / "scaling"))
-    collect = json.loads((tmp_path / "scaling" / "collect.json").read_text())
+                  "eval", "--engines", "multiproc", "--out", str(out))
+    collect = json.loads((out / "collect.json").read_text())
     assert [(r["engine"], r["workers"]) for r in collect] == [("multiproc", 2)]
     assert collect[0]["steps_per_s"] > 0 and "| multiproc | 2 |" in printed
-    assert json.loads((tmp_path / "scaling" / "update.json").read_text())["updates"] >= 1
+    assert json.loads((out / "update.json").read_text())["updates"] >= 1
+    (evaluation,) = json.loads((out / "eval.json").read_text())  # each prefix in turn, as bc_oat evaluates them
+    assert list(evaluation["by_prefix"]) == ["1", "8"] and (out / "eval" / "multiproc-2.json").exists()
+    assert evaluation["seconds"] == pytest.approx(sum(p["seconds"] for p in evaluation["by_prefix"].values()))
+    assert "wall s, k = 1 / 8" in printed
 
 
 @pytest.mark.parametrize(("flags", "message"), [(["--algo", "sac"], "algo must be one of"),
