@@ -43,7 +43,7 @@ from torchrl_oat.tokenizer_training import quick_fields, train_config, train_tok
 from torchrl_oat.tokenizers import REGISTRY, load_tokenizer
 from torchrl_oat.tokenizers.factory import KINDS
 from torchrl_oat.tokenizers.oat import OAT_REFERENCE
-from torchrl_oat.training import TrainConfig
+from torchrl_oat.training import TrainConfig, checkpoint_seconds
 from torchrl_oat.windows import DemoWindows
 
 
@@ -178,7 +178,8 @@ def main(args: Args) -> dict:
     torch.manual_seed(args.seed)  # after the demos: a run that generates them trains as one that loads them
     windows = DemoWindows(demos, seed=args.seed, balance_tasks=args.balance_tasks)
     small = {"width": 32, "depth": 1} if args.quick else {}
-    # training seconds per stage, kept across resumed runs (a skipped stage keeps the time it took)
+    # training seconds per stage, kept across resumed runs (a skipped stage keeps the time it took, a resumed
+    # one adds the time its checkpoint holds)
     seconds_path = out / "train_seconds.json"
     seconds = json.loads(seconds_path.read_text()) if seconds_path.exists() else {}
 
@@ -195,7 +196,7 @@ def main(args: Args) -> dict:
             model = quick_fields(args.tokenizer) if args.quick else {}
             model |= reference  # OATConfig fields
             model |= tok_fields
-            tick = time.perf_counter()
+            tick = time.perf_counter() - (checkpoint_seconds(out / "tokenizer.ckpt") if args.resume else 0.0)
             tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
                                   checkpoint=out / "tokenizer.ckpt", resume=args.resume, logger=logger,
                                   device=device, **model)
@@ -219,7 +220,7 @@ def main(args: Args) -> dict:
     else:
         cfg = TrainConfig(**{**TRAIN_DEFAULTS, "steps": args.policy_steps, "bf16": args.bf16,
                              **({"warmup": 5} if args.quick else {})})
-        tick = time.perf_counter()
+        tick = time.perf_counter() - (checkpoint_seconds(out / "policy.ckpt") if args.resume else 0.0)
         blocks = {"block_size": args.block_size} if args.block_size != 1 else {}
         policy = train_policy(windows, tok, cfg=cfg, checkpoint=out / "policy.ckpt", resume=args.resume,
                               logger=logger, device=device, code_smoothing=args.code_smoothing, **small, **blocks,

@@ -2,7 +2,7 @@ import pytest
 import torch
 from torch import nn
 
-from torchrl_oat.training import TrainConfig, fit
+from torchrl_oat.training import TrainConfig, checkpoint_seconds, fit
 
 
 class Quadratic(nn.Module):
@@ -53,8 +53,11 @@ def test_resume_continues_a_killed_run_exactly(tmp_path):
     assert torch.load(ckpt, weights_only=False)["step"] == 20
     resumed = Quadratic()
     # the RNG state is restored with the checkpoint, so the batches after step 20 are the same ones
+    before = checkpoint_seconds(ckpt)  # the killed run's first 20 steps
+    assert before == torch.load(ckpt, weights_only=False)["elapsed"] > 0
     fit(resumed, noisy, cfg, checkpoint=ckpt, resume=True)
     assert torch.allclose(resumed.w, straight.w)
+    assert checkpoint_seconds(ckpt) > before and checkpoint_seconds(tmp_path / "none.pt") == 0.0
 
 
 def test_resume_refuses_another_config(tmp_path):

@@ -265,6 +265,14 @@ def _log_eval(evaluate, ema: AveragedModel, logger, prefix: str, step: int, elap
 
 
 @torch.no_grad()
+def checkpoint_seconds(path: str | os.PathLike | None) -> float:
+    """The training seconds a :func:`fit` checkpoint at ``path`` holds (0 where there is none): what a resumed
+    run adds its own time to, so that a stage killed and resumed reports the time of both parts."""
+    if path is None or not Path(path).exists():
+        return 0.0
+    return float(torch.load(path, map_location="cpu", weights_only=True)["elapsed"])
+
+
 def copy_buffers(source: nn.Module, target: nn.Module) -> None:
     """The model's buffers into its EMA copy: ``AveragedModel`` averages parameters only and would keep the
     buffers it was built with — learned state kept in buffers (FASTER's EMA codebooks) would stay at its
