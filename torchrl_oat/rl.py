@@ -271,10 +271,26 @@ def collected(collector, cfg: RLConfig, record: dict):
         except StopIteration:
             return
         except Exception as err:
+            why = f"{type(err).__name__}: {err}"
+            dead = [w for w in dead_workers(collector) if w not in why]
             raise RuntimeError(f"the {cfg.collector} collection failed during iteration {record['iteration'] + 1} "
-                               f"({type(err).__name__}: {err}); the checkpoint holds the {record['iteration']} "
+                               f"({'; '.join([*dead, why])}); the checkpoint holds the {record['iteration']} "
                                f"completed iterations: resume the run to continue from there") from err
         yield batch
+
+
+def dead_workers(collector) -> list[str]:
+    """``worker i (exit code c)`` for each of a multi-process collector's workers that has exited with an error
+    (the engine's own error may name another cause, e.g. a worker it could not close while shutting down)."""
+    dead = []
+    for i, proc in enumerate(getattr(collector, "procs", None) or []):
+        try:
+            code = proc.exitcode
+        except ValueError:  # closed by the engine already
+            continue
+        if code not in (None, 0):
+            dead.append(f"worker {i} (exit code {code})")
+    return dead
 
 
 def ids_written(data: TensorDictBase) -> torch.Tensor:
