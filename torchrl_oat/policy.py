@@ -111,7 +111,6 @@ class TokenPolicy(TensorDictModuleBase):
         self.in_keys = [keys.OBS_HISTORY, keys.TASK]
         self.out_keys = [keys.ACTION_TOKENS_KEY, TOKEN_LOG_PROB_KEY, LOG_PROB_KEY]
         self.num_tokens, self.obs_horizon = num_tokens, obs_horizon
-        self.temperature, self.top_k = cfg.temperature, cfg.top_k
         self.block_size = cfg.block_size
         if num_tokens % cfg.block_size:
             raise ValueError(f"block_size {cfg.block_size} does not divide num_tokens {num_tokens}")
@@ -145,6 +144,16 @@ class TokenPolicy(TensorDictModuleBase):
         self.stop_head = StopHead(width, num_tokens, self.stop_lengths, cfg.stop_init) if self.stop_lengths else None
         if self.stop_head is not None:
             self.out_keys.append(DEPTH_KEY)
+
+    @property
+    def temperature(self) -> float:
+        """Sampling temperature (of :attr:`sampling`)."""
+        return self.sampling.temperature
+
+    @property
+    def top_k(self) -> int:
+        """Ids sampling draws among (of :attr:`sampling`; 0: all)."""
+        return self.sampling.top_k
 
     # -- pieces --------------------------------------------------------------------------------------
     def _memory(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
@@ -189,14 +198,14 @@ class TokenPolicy(TensorDictModuleBase):
 
     def logits(self, td: TensorDictBase, ids: torch.Tensor | None = None) -> torch.Tensor:
         """Teacher-forced logits as sampling sees them: temperature-scaled, ``-inf`` outside the top k."""
-        return self.sampling.mask(self.teacher_forced(td, ids) / self.temperature)
+        return self.sampling.mask(self.sampling.scale(self.teacher_forced(td, ids)))
 
     def get_dist(self, td: TensorDictBase) -> TokenDist:
         """The teacher-forced distribution over the stored ids (one categorical per position, fp32), with the
         untruncated logits of the ids at ``raw_logits``. With a stop head each position's categorical has one
         more category, STOP (index ``V_out``), which a row's first ``PAD`` is scored as."""
         x = self._hidden(td)
-        raw = self._head(x).float() / self.temperature
+        raw = self.sampling.scale(self._head(x).float())
         if self.stop_head is None:
             return TokenDist(self.sampling.mask(raw), self.eos, raw_logits=raw)
         joint = self.stop_head.joint(self.sampling.mask(raw), self.stop_head.logit(self.norm(x)))
