@@ -2,7 +2,7 @@ import pytest
 import torch
 from torch import nn
 
-from torchrl_oat.training import TrainConfig, checkpoint_seconds, fit
+from torchrl_oat.training import TrainConfig, checkpoint_seconds, ema_model, fit
 
 
 class Quadratic(nn.Module):
@@ -105,6 +105,24 @@ def test_the_ema_copy_keeps_the_models_learned_buffers():
     model = Counting()
     ema = fit(model, lambda: torch.ones(4), TrainConfig(steps=7, warmup=1, progress=False))
     assert model.seen.item() == 7 and ema.module.seen.item() == 7
+
+
+def test_the_ema_copy_stays_copyable_when_a_buffer_requires_grad():
+    """A buffer used as a loss seed and marked ``requires_grad`` (vector-quantize-pytorch's ``zero``) copies into
+    the EMA model as a plain value: the saved copy is a deep copy, which a graph node would break."""
+
+    class Seeded(Quadratic):
+        def __init__(self):
+            super().__init__()
+            self.register_buffer("zero", torch.tensor(0.0), persistent=False)
+
+        def loss(self, batch):
+            seed = self.zero.requires_grad_()
+            loss = seed + ((self.w - batch) ** 2).sum()
+            return loss, {"loss": loss.item()}
+
+    ema = fit(Seeded(), lambda: torch.ones(2), TrainConfig(steps=3, warmup=1, progress=False))
+    assert ema.module.zero.is_leaf and ema_model(ema).zero.item() == 0.0
 
 
 class RecordsPrecision(Quadratic):

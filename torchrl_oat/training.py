@@ -273,10 +273,13 @@ def checkpoint_seconds(path: str | os.PathLike | None) -> float:
     return float(torch.load(path, map_location="cpu", weights_only=True)["elapsed"])
 
 
+@torch.no_grad()
 def copy_buffers(source: nn.Module, target: nn.Module) -> None:
     """The model's buffers into its EMA copy: ``AveragedModel`` averages parameters only and would keep the
     buffers it was built with — learned state kept in buffers (FASTER's EMA codebooks) would stay at its
-    initial values; constant buffers (masks, embeddings, statistics) copy to themselves."""
+    initial values; constant buffers (masks, embeddings, statistics) copy to themselves. Without gradient
+    tracking: a buffer the model marks ``requires_grad`` (vector-quantize-pytorch's ``zero`` loss seed) would
+    otherwise leave a graph node in the copy, which ``deepcopy`` (:func:`ema_model`) refuses."""
     for mine, theirs in zip(target.buffers(), source.buffers(), strict=True):
         mine.copy_(theirs)
 
