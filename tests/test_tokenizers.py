@@ -255,6 +255,30 @@ def test_seeded_tiny_oat_overfits_a_small_batch():
     assert mse < 0.2 * first, (first, mse)
 
 
+def test_seeded_oat_training_is_reproducible_on_two_threads():
+    """Two seeded trainings give bitwise the same weights with two torch threads: no op in the loss accumulates its
+    gradient in a thread-dependent order (advanced indexing's backward did, in the decoder's per-prefix queries)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        weights = []
+        for _ in range(2):
+            torch.manual_seed(0)
+            tok = make("oat")
+            x = smooth_chunks(64, 32, 4)
+            opt = torch.optim.AdamW(tok.parameters(), lr=3e-3)
+            tok.train()
+            for _ in range(10):
+                loss, _ = tok.loss(x)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            weights.append(tok.state_dict())
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+
 # -- Bin and FAST ------------------------------------------------------------------------------------
 def test_bin_error_is_half_a_bin():
     tok = make("bin")

@@ -283,11 +283,13 @@ class ChunkDecoder(nn.Module):
         else:
             query_set = None
         if first.drop.p and self.training:  # dropout differs per sample: no shared first half
-            x = queries.expand(B, -1, -1) if query_set is None else queries[query_set]
+            x = queries.expand(B, -1, -1) if query_set is None else queries.index_select(0, query_set)
             x = first.self_attend(x, self.mask)  # [B, H, d]
         else:  # the queries are constants, so the first self-attention is shared by the samples of one set
             x = self._first_half(queries)  # [1 or n, H, d]
-            x = x.expand(B, -1, -1) if query_set is None else x[query_set]  # [B, H, d]
+            # index_select, not x[query_set]: advanced indexing's backward accumulates in a thread-dependent order on
+            # the CPU, so seeded trainings differed run to run; index_select's (index_add) is ordered
+            x = x.expand(B, -1, -1) if query_set is None else x.index_select(0, query_set)  # [B, H, d]
         x = first.attend_context(x, context=slots, context_mask=context_mask)
         for block in rest:
             x = block(x, mask=self.mask, context=slots, context_mask=context_mask)
