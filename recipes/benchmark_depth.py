@@ -7,12 +7,16 @@
 
 For each trained OAT run (a ``bc_oat.py`` directory or agent file) every configuration — fixed ``k`` ∈
 ``--prefixes``, :class:`~torchrl_oat.depth.ConfidenceRule` at each ``--confidence`` threshold and
-:class:`~torchrl_oat.depth.RefinementRule` at each ``--refinement`` threshold, and with ``--learned`` the run's
+:class:`~torchrl_oat.depth.RefinementRule` at each ``--refinement`` threshold (the confidence rules reading the next
+id's distribution, or with ``--drawn-*`` the one the last id was drawn from), and with ``--learned`` the run's
 fine-tuned policy with a learned stop head (``rl_finetune.py --adaptive-depth``) — is evaluated on the same fixed
 episodes (the run's seed; ``--episodes`` per task; a fixed ``k`` the ``bc_oat.py`` run evaluated on those
-episodes already is read from its ``eval/k<k>.json``) and its batch-1 decision latency is timed on the same
+episodes already is read from its ``eval/k<k>.json``) and its batch-1 decisions are timed on the same
 observations (``--latency-obs`` states visited by the run's own ``k = K`` policy, round-robin over the
-configurations, one torch thread). Each (run, configuration) evaluation is written to
+configurations, one torch thread), each by the ids it used. A configuration's latency is the mean over the
+decisions of its evaluation: the time of a decision with ``k`` ids weighted by how often it chose ``k`` there (a
+rule chooses other ``k`` at the visited states than on its own episodes, so their plain mean would price other
+decisions). Each (run, configuration) evaluation is written to
 ``<out>/<run>/<config>.json`` and skipped when there, so an interrupted benchmark resumes.
 
 The aggregate — per configuration the mean success over runs with a 95% two-level bootstrap interval (runs,
@@ -25,6 +29,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import re
 import shlex
 import sys
 from dataclasses import dataclass
@@ -39,7 +44,7 @@ from torchrl_oat import keys, report
 from torchrl_oat.agent import TokenAgent, load_agent
 from torchrl_oat.depth import ConfidenceRule, DepthRule, RefinementRule
 from torchrl_oat.evaluation import evaluate_agent
-from torchrl_oat.latency import mean_decision_latency
+from torchrl_oat.latency import latency_by_depth
 from torchrl_oat.stats import counts_from_eval, success_interval
 
 
@@ -53,6 +58,11 @@ class Args:
     """ConfidenceRule thresholds (largest next-id probability): stop where the next id is at least this sure."""
     uncertain: tuple[float, ...] = (0.3, 0.5)
     """ConfidenceRule(stop_when="uncertain") thresholds: stop where the next id is less sure than this."""
+    drawn_confidence: tuple[float, ...] = (0.7, 0.9)
+    """ConfidenceRule(reads="drawn") thresholds: stop where the last id was drawn at least this sure (no pass is
+    spent on a block not drawn)."""
+    drawn_uncertain: tuple[float, ...] = (0.3, 0.5)
+    """ConfidenceRule(stop_when="uncertain", reads="drawn") thresholds."""
     refinement: tuple[float, ...] = (0.1, 0.2)
     """RefinementRule thresholds (RMS move of the executed actions, normalised units)."""
     episodes: int = 50
@@ -74,6 +84,9 @@ def configs(args: Args, num_tokens: int) -> dict[str, int | DepthRule]:
     fixed = {f"k{k}": k for k in args.prefixes if k <= num_tokens}
     rules = {f"confidence{t:g}": ConfidenceRule(t) for t in args.confidence}
     rules |= {f"uncertain{t:g}": ConfidenceRule(t, stop_when="uncertain") for t in args.uncertain}
+    rules |= {f"drawn-confidence{t:g}": ConfidenceRule(t, reads="drawn") for t in args.drawn_confidence}
+    rules |= {f"drawn-uncertain{t:g}": ConfidenceRule(t, stop_when="uncertain", reads="drawn")
+              for t in args.drawn_uncertain}
     rules |= {f"refinement{t:g}": RefinementRule(t) for t in args.refinement}
     return fixed | rules
 
@@ -141,17 +154,42 @@ def evaluate_run(args: Args, path: str, out: Path, learned: str | None = None) -
         results[name] = r
         print(f"  {name}: success {r['success']:.3f}, {r['mean_tokens']:.2f} ids per decision ({r['seconds']:.0f} s)",
               flush=True)
-    latency_file = out / "latency.json"
+    latency_file = out / "latency_by_depth.json"
     latency = json.loads(latency_file.read_text()) if latency_file.exists() else {}
     missing = {name: entry for name, entry in table.items() if name not in latency}
     if missing:  # the configurations not timed yet (all, or ones added since)
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
         obs = visited_observations(agent, args.latency_obs, seed)
-        latency |= mean_decision_latency(missing, obs)
+        latency |= {name: {str(k): ms for k, ms in by_k.items()}
+                    for name, by_k in latency_by_depth(missing, obs).items()}
         torch.set_num_threads(threads)
         report.write_json(latency_file, latency)
-    return {"evaluations": results, "latency_ms": latency, "num_tokens": agent.num_tokens}
+    return {"evaluations": results, "latency_by_depth": latency, "num_tokens": agent.num_tokens}
+
+
+def evaluated_latency(run: dict, name: str) -> tuple[float, float]:
+    """A configuration's mean decision latency over the decisions it made in its evaluation: the median time of
+    a decision that used ``k`` ids (timed at the visited states) weighted by how often it used ``k`` there, and
+    the share of decisions whose ``k`` was never timed (costed at the fixed prefix ``k``'s time, else the
+    nearest timed ``k``'s)."""
+    timed = {int(k): ms for k, ms in run["latency_by_depth"][name].items()}
+    counts: dict[int, int] = {}
+    for by_k in run["evaluations"][name]["tokens_by_task"].values():
+        for k, c in by_k.items():
+            counts[int(k)] = counts.get(int(k), 0) + c
+    total, untimed, ms = sum(counts.values()), 0, 0.0
+    if not total:
+        raise ValueError(f"{name}: its evaluation recorded no decisions")
+    for k, c in counts.items():
+        if k not in timed:
+            untimed += c
+            fixed = run["latency_by_depth"].get(f"k{k}", {}).get(str(k))
+            cost = fixed if fixed is not None else timed[min(timed, key=lambda t: abs(t - k))]
+        else:
+            cost = timed[k]
+        ms += c * cost
+    return ms / total, untimed / total
 
 
 def aggregate(per_run: dict[str, dict]) -> dict:
@@ -162,7 +200,8 @@ def aggregate(per_run: dict[str, dict]) -> dict:
     for name in names:
         evals = [run["evaluations"][name] for run in per_run.values()]
         success = success_interval([counts_from_eval(e["success_by_task"], e["episodes"]) for e in evals])
-        latency = sum(run["latency_ms"][name] for run in per_run.values()) / len(per_run)
+        weighted = [evaluated_latency(run, name) for run in per_run.values()]
+        latency = sum(ms for ms, _ in weighted) / len(weighted)
         tokens_by_task = {}
         for e in evals:
             for task, counts in e["tokens_by_task"].items():
@@ -170,7 +209,9 @@ def aggregate(per_run: dict[str, dict]) -> dict:
                 for k, c in counts.items():
                     merged[k] = merged.get(k, 0) + c
         rows[name] = {"success": success, "mean_tokens": sum(e["mean_tokens"] for e in evals) / len(evals),
-                      "latency_ms": latency, "tokens_by_task": tokens_by_task,
+                      "latency_ms": latency, "latency_untimed_share": max(u for _, u in weighted),
+                      "latency_by_depth": [run["latency_by_depth"][name] for run in per_run.values()],
+                      "tokens_by_task": tokens_by_task,
                       "tokens_by_decision": [e["tokens_by_decision"] for e in evals]}
     for row in rows.values():
         row["latency_share"] = row["latency_ms"] / rows[full]["latency_ms"] if full in rows else None
@@ -191,11 +232,14 @@ def markdown(table: dict, header: str) -> str:
 def plot(table: dict, frontier: Path, histogram: Path) -> None:
     rows = table["configs"]
     fig, ax = report.subplots(figsize=(5.5, 3.6))
-    labels = {"k": "fixed k", "confidence": "stop when confident", "uncertain": "stop when uncertain",
-              "refinement": "refinement rule", "learned": "learned stop (RL)"}
+    labels = {"k": "fixed k", "confidence": "stop when the next id is sure",
+              "uncertain": "stop when the next id is unsure", "drawn-confidence": "stop when the last id was sure",
+              "drawn-uncertain": "stop when the last id was unsure", "refinement": "refinement rule",
+              "learned": "learned stop (RL)"}
     for group, marker, color in (("k", "o-", "C0"), ("confidence", "s", "C1"), ("uncertain", "D", "C3"),
+                                 ("drawn-confidence", "s", "C5"), ("drawn-uncertain", "D", "C6"),
                                  ("refinement", "^", "C2"), ("learned", "*", "C4")):
-        names = [n for n in rows if n.startswith(group) and (group != "k" or n[1:].isdigit())]
+        names = [n for n in rows if re.sub(r"[\d.]+$", "", n) == group]
         if not names:
             continue
         x = [rows[n]["latency_ms"] for n in names]
@@ -232,6 +276,7 @@ def main(args: Args) -> dict:
     if args.quick:
         args.episodes, args.latency_obs = 2, 4
         args.confidence, args.uncertain = args.confidence[-1:], args.uncertain[-1:]
+        args.drawn_confidence, args.drawn_uncertain = args.drawn_confidence[-1:], args.drawn_uncertain[-1:]
         args.refinement = args.refinement[-1:]
     if args.learned and len(args.learned) != len(args.runs):
         raise SystemExit(f"--learned gives one agent per run: {len(args.runs)} runs, {len(args.learned)} agents")
@@ -245,8 +290,13 @@ def main(args: Args) -> dict:
     table |= {"runs": list(per_run), "episodes_per_task": args.episodes, "latency_obs": args.latency_obs,
               "command": "python " + shlex.join(sys.argv), "machine": report.machine(),
               "date": datetime.date.today().isoformat()}
-    header = (f"{len(per_run)} run(s) ({', '.join(per_run)}), {args.episodes} episodes per task each, "
-              f"latency over {args.latency_obs} visited observations at batch 1 ({table['machine']['cpu']})")
+    header = (f"{len(per_run)} run(s) ({', '.join(per_run)}), {args.episodes} episodes per task each; latency: "
+              f"batch 1, each decision timed by its ids at {args.latency_obs} visited observations, weighted by the "
+              f"ids chosen in the evaluation ({table['machine']['cpu']})")
+    untimed = {n: r["latency_untimed_share"] for n, r in table["configs"].items() if r["latency_untimed_share"]}
+    if untimed:
+        header += ("\n\nDecisions whose ids were never timed (costed at the fixed prefix's time), largest share over "
+                   "runs: " + ", ".join(f"{n} {u:.3f}" for n, u in untimed.items()))
     text = markdown(table, header)
     print(text)
     targets = [(out / "results", out / "frontier.png", out / "depth_by_task.png")]

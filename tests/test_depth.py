@@ -13,7 +13,7 @@ from torchrl_oat.agent import ChunkAgent, TokenAgent
 from torchrl_oat.chunk_policy import ChunkPolicy
 from torchrl_oat.depth import DEPTH_KEY, AdaptiveActor, ConfidenceRule, RefinementRule, default_lengths
 from torchrl_oat.evaluation import evaluate_agent
-from torchrl_oat.latency import decision_latency
+from torchrl_oat.latency import decision_latency, latency_by_depth
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.policy import LOG_PROB_KEY, PAD, TokenPolicy
 from torchrl_oat.tokenizers import BinTokenizer, OATTokenizer
@@ -56,6 +56,9 @@ def test_default_lengths():
                                          (ConfidenceRule(-1.0, measure="entropy"), 8),
                                          (ConfidenceRule(0.0, stop_when="uncertain"), 8),
                                          (ConfidenceRule(1.01, stop_when="uncertain"), 1),
+                                         (ConfidenceRule(0.0, reads="drawn"), 1),
+                                         (ConfidenceRule(1.01, reads="drawn"), 8),
+                                         (ConfidenceRule(1.01, stop_when="uncertain", reads="drawn"), 1),
                                          (RefinementRule(0.0), 8), (RefinementRule(math.inf), 2)])
 def test_rules_at_their_extremes_are_fixed_prefixes(tok, rule, k, greedy):
     """Same seed, same ids as the fixed prefix (the rule draws no id it does not keep)."""
@@ -71,17 +74,41 @@ def test_rules_at_their_extremes_are_fixed_prefixes(tok, rule, k, greedy):
 def test_confidence_rule_stops_rows_where_the_next_id_is_concentrated(tok):
     p = policy(tok, top_k=0)
     td = obs()
+
+    def between(p_max):  # a threshold with rows on both sides
+        middle = p_max.sort().values[2:4]
+        assert middle[0] < middle[1]
+        return float(middle.mean())
+
     with torch.no_grad():
         logits = p.teacher_forced(td, torch.zeros(6, 1, dtype=torch.long))  # the first id's distribution, [6, 1, V]
     top = logits.softmax(-1).max(-1).values[:, 0]  # [6]
-    # with the row's own first id the second id's distribution decides; measure it as the rule would
-    out = decide(AdaptiveActor(p, ConfidenceRule(0.5, lengths=(1, 8))), greedy=True)
+    # reads="next": with the row's own first id, the second id's distribution decides
+    out = decide(p.with_prefix(1), greedy=True)
     with torch.no_grad():
-        second = p.teacher_forced(td, out[keys.ACTION_TOKENS_KEY][:, :1].repeat(1, 2))[:, 1].softmax(-1).max(-1).values
-    assert top.shape == (6,)
-    assert torch.equal(out[DEPTH_KEY], torch.where(second >= 0.5, 1, 8))
-    inverse = decide(AdaptiveActor(p, ConfidenceRule(0.5, stop_when="uncertain", lengths=(1, 8))), greedy=True)
-    assert torch.equal(inverse[DEPTH_KEY], torch.where(second >= 0.5, 8, 1))
+        second = p.teacher_forced(td, out[keys.ACTION_TOKENS_KEY].repeat(1, 2))[:, 1].softmax(-1).max(-1).values
+    tau = between(second)
+    out = decide(AdaptiveActor(p, ConfidenceRule(tau, lengths=(1, 8))), greedy=True)
+    assert torch.equal(out[DEPTH_KEY], torch.where(second >= tau, 1, 8))
+    inverse = decide(AdaptiveActor(p, ConfidenceRule(tau, stop_when="uncertain", lengths=(1, 8))), greedy=True)
+    assert torch.equal(inverse[DEPTH_KEY], torch.where(second >= tau, 8, 1))
+    # reads="drawn": the distribution the first id was drawn from decides
+    tau = between(top)
+    drawn = decide(AdaptiveActor(p, ConfidenceRule(tau, reads="drawn", lengths=(1, 8))), greedy=True)
+    assert torch.equal(drawn[DEPTH_KEY], torch.where(top >= tau, 1, 8))
+
+
+@pytest.mark.parametrize(("rule", "passes"), [(ConfidenceRule(0.0), 2), (ConfidenceRule(0.0, reads="drawn"), 1),
+                                              (RefinementRule(math.inf), 2)])
+def test_a_rule_reading_the_drawn_ids_spends_no_pass_past_its_stop(tok, rule, passes):
+    """Stopping at i ids costs i forward passes (block size 1) when the rule reads what was drawn, i + 1 when
+    it reads the next id's distribution."""
+    p = policy(tok)
+    calls = []
+    step = p.blocks[0].step
+    p.blocks[0].step = lambda *a, **kw: calls.append(1) or step(*a, **kw)
+    depth = decide(AdaptiveActor(p, rule, tok, num_exec=4), greedy=True)[DEPTH_KEY]
+    assert (depth == (2 if isinstance(rule, RefinementRule) else 1)).all() and len(calls) == passes
 
 
 def test_recorded_depth_matches_the_ids_and_the_log_prob_is_get_dists(tok):
@@ -117,6 +144,8 @@ def test_bad_rules_and_agents_raise(tok):
         ConfidenceRule(0.5, measure="variance")
     with pytest.raises(ValueError, match="stop_when"):
         ConfidenceRule(0.5, stop_when="bored")
+    with pytest.raises(ValueError, match="reads must be one of next, drawn"):
+        ConfidenceRule(0.5, reads="last")
     with pytest.raises(ValueError, match="multiples of the block size"):
         AdaptiveActor(policy(tok, block_size=2), ConfidenceRule(0.5))
     with pytest.raises(ValueError, match="tokenizer and num_exec"):
@@ -154,3 +183,6 @@ def test_evaluation_records_the_ids_each_decision_used(tok):
     assert fixed["mean_tokens"] == 2 and fixed["tokens_by_task"] == {t: {"2": 12} for t in agent.tasks}
     one = obs(1).set(keys.OBS_HISTORY, torch.zeros(1, 2, 39)).set(keys.TASK, torch.eye(2)[:1])
     assert decision_latency(agent, one, depth=RefinementRule(0.1), repeats=2) > 0
+    by_depth = latency_by_depth({"k4": (agent, 4), "second": (agent, RefinementRule(math.inf))}, obs(2).set(
+        keys.OBS_HISTORY, torch.zeros(2, 2, 39)).set(keys.TASK, torch.eye(2)), rounds=1, repeats=2)
+    assert list(by_depth["k4"]) == [4] and list(by_depth["second"]) == [2], "each decision timed by its ids"

@@ -418,7 +418,8 @@ def test_benchmark_depth_quick(bc_quick_run, tmp_path):
     out = tmp_path / "depth"
     printed = run("recipes/benchmark_depth.py", "--quick", "--runs", str(run_dir), "--out", str(out))
     table = json.loads((out / "results.json").read_text())
-    assert set(table["configs"]) == {"k1", "k2", "k4", "k8", "confidence0.9", "uncertain0.5", "refinement0.2"}
+    assert set(table["configs"]) == {"k1", "k2", "k4", "k8", "confidence0.9", "uncertain0.5", "drawn-confidence0.9",
+                                     "drawn-uncertain0.5", "refinement0.2"}
     assert table["configs"]["k8"]["latency_share"] == 1.0 and table["configs"]["k2"]["mean_tokens"] == 2
     for row in table["configs"].values():
         assert 0 <= row["success"]["mean"] <= 1 and row["latency_ms"] > 0 and 1 <= row["mean_tokens"] <= 8
@@ -444,6 +445,19 @@ def test_benchmark_depth_reads_the_runs_own_fixed_prefix_evaluations(tmp_path):
     assert depth.run_evaluation(args, str(run_dir / "agent.pt"), 2) is None, "an agent file has no evaluations"
 
 
+def test_benchmark_depth_prices_each_configuration_at_the_ids_it_chose_in_its_evaluation():
+    depth = recipe("benchmark_depth")
+    run = {"latency_by_depth": {"k1": {"1": 10.0}, "k8": {"8": 30.0}, "rule": {"1": 11.0, "8": 33.0}},
+           "evaluations": {"rule": {"tokens_by_task": {"a": {"1": 3, "8": 1}, "b": {"4": 1}}}}}
+    ms, untimed = depth.evaluated_latency(run, "rule")  # k = 4 never timed, no fixed k4: the nearest timed k (1)
+    assert ms == pytest.approx((3 * 11 + 33 + 11) / 5) and untimed == pytest.approx(0.2)
+    run["latency_by_depth"]["k4"] = {"4": 20.0}
+    assert depth.evaluated_latency(run, "rule")[0] == pytest.approx((3 * 11 + 33 + 20) / 5)
+    run["evaluations"]["rule"]["tokens_by_task"] = {}
+    with pytest.raises(ValueError, match="rule: its evaluation recorded no decisions"):
+        depth.evaluated_latency(run, "rule")
+
+
 def test_rl_finetune_learns_depth_and_benchmark_depth_adds_it(bc_quick_run, tmp_path):
     """--adaptive-depth: a stop head on the BC policy, trained under a token cost; the tuned agent reloads with
     it and is one more point of the depth benchmark (evaluated and timed on top of the cached ones)."""
@@ -460,10 +474,10 @@ def test_rl_finetune_learns_depth_and_benchmark_depth_adds_it(bc_quick_run, tmp_
     tuned = load_agent(out / "agent.pt")
     assert tuned.policy.stop_lengths == (1, 2, 4) and tuned.policy.stop_head is not None
     depth = tmp_path / "depth"
-    here("benchmark_depth", "--quick", "--runs", str(run_dir), "--prefixes", "8", "--confidence", "--uncertain",
-         "--refinement", "--out", str(depth))
-    printed = here("benchmark_depth", "--quick", "--runs", str(run_dir), "--prefixes", "8", "--confidence",
-                   "--uncertain", "--refinement", "--learned", str(out / "agent.pt"), "--out", str(depth))
+    none = ("--confidence", "--uncertain", "--drawn-confidence", "--drawn-uncertain", "--refinement")
+    here("benchmark_depth", "--quick", "--runs", str(run_dir), "--prefixes", "8", *none, "--out", str(depth))
+    printed = here("benchmark_depth", "--quick", "--runs", str(run_dir), "--prefixes", "8", *none,
+                   "--learned", str(out / "agent.pt"), "--out", str(depth))
     table = json.loads((depth / "results.json").read_text())
     assert set(table["configs"]) == {"k8", "learned"} and "learned: success" in printed
     assert table["configs"]["learned"]["latency_ms"] > 0 and 1 <= table["configs"]["learned"]["mean_tokens"] <= 8

@@ -12,11 +12,13 @@ retraining: the rules read what the policy and the tokenizer already compute.
   (``measure="max_prob"``), or its entropy ≤ ``threshold`` nats (``measure="entropy"``). Deciding costs the
   next id's forward pass, which is not sampled when the row stops. ``stop_when="uncertain"`` turns the test
   around (stop when the next id is *not* concentrated): a prefix decodes to the tokenizer's estimate over
-  every continuation, which may serve better than one uncertain draw.
+  every continuation, which may serve better than one uncertain draw. ``reads="drawn"`` tests the
+  distribution the last id was drawn from instead (the policy computed it already, so a decision that stops
+  at ``i`` ids costs ``i`` forward passes, not ``i + 1``).
 - :class:`RefinementRule` — at each allowed length after the first, decode the new prefix and the previous
   one and stop when the executed part of the chunk (its first ``num_exec`` actions) moved by less than
   ``threshold`` (root mean square, normalised action units): the prefix has converged. Its shortest length is
-  the second allowed one.
+  the second allowed one. It reads ids only, so it decides right after drawing them (``reads = "drawn"``).
 
 At the extremes each rule is a fixed prefix: a confidence threshold of 0 probability stops at the first
 allowed length, one above 1 never stops (``K``) (the other way round with ``stop_when="uncertain"``); a
@@ -34,6 +36,8 @@ Examples:
     (True, [1, 1, 1])
     >>> AdaptiveActor(policy, ConfidenceRule(1.1))(td)["vla_action", "depth"].tolist()  # never stops
     [8, 8, 8]
+    >>> AdaptiveActor(policy, ConfidenceRule(0.0, reads="drawn"))(td)["vla_action", "depth"].tolist()
+    [1, 1, 1]
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ from torchrl_oat.wrapper import Wrapper
 
 MEASURES = ("max_prob", "entropy")
 STOP_WHEN = ("confident", "uncertain")
+READS = ("next", "drawn")
 
 
 def default_lengths(num_tokens: int) -> tuple[int, ...]:
@@ -64,7 +69,12 @@ class DepthRule:
     Args:
         lengths: the allowed prefix lengths (default ``1, 2, 4, .. K``); each a multiple of the policy's block
             size; ``K`` is always the last.
+
+    ``reads``: which block's log-probabilities :meth:`stops` is given at length ``i``: ``"next"`` (ids
+    ``i .. i + n - 1``, not drawn yet) or ``"drawn"`` (the block ending at ``i``).
     """
+
+    reads = "next"
 
     def __init__(self, threshold: float, lengths: Sequence[int] | None = None):
         self.threshold = float(threshold)
@@ -96,8 +106,8 @@ class DepthRule:
         return self.stops(i, ids, logp)
 
     def stops(self, i: int, ids: torch.Tensor, logp: torch.Tensor) -> torch.Tensor | None:
-        """The rows that end at the allowed length ``i``: ids so far ``[B, i]``, the next block's
-        log-probabilities over what sampling draws from ``[B, n, V']`` (temperature, top-k)."""
+        """The rows that end at the allowed length ``i``: ids so far ``[B, i]``, the log-probabilities over what
+        sampling draws from ``[B, n, V']`` (temperature, top-k) of the block :attr:`reads` names."""
         raise NotImplementedError
 
     def __repr__(self) -> str:
@@ -112,28 +122,33 @@ class ConfidenceRule(DepthRule):
             nats (``entropy``).
         measure: ``"max_prob"`` or ``"entropy"``.
         stop_when: ``"confident"`` (the test above) or ``"uncertain"`` (its negation).
+        reads: ``"next"`` (the next id's distribution; one forward pass more where a row stops) or ``"drawn"``
+            (the distribution the last id was drawn from).
         lengths: the allowed lengths (default ``1, 2, 4, .. K``).
     """
 
     def __init__(self, threshold: float, measure: str = "max_prob", stop_when: str = "confident",
-                 lengths: Sequence[int] | None = None):
+                 reads: str = "next", lengths: Sequence[int] | None = None):
         if measure not in MEASURES:
             raise ValueError(f"measure must be one of {', '.join(MEASURES)}, got {measure!r}")
         if stop_when not in STOP_WHEN:
             raise ValueError(f"stop_when must be one of {', '.join(STOP_WHEN)}, got {stop_when!r}")
+        if reads not in READS:
+            raise ValueError(f"reads must be one of {', '.join(READS)}, got {reads!r}")
         super().__init__(threshold, lengths)
-        self.measure, self.stop_when = measure, stop_when
+        self.measure, self.stop_when, self.reads = measure, stop_when, reads
         self._log_threshold = math.log(self.threshold) if self.threshold > 0 else -math.inf
 
     def stops(self, i: int, ids: torch.Tensor, logp: torch.Tensor) -> torch.Tensor:
         if self.measure == "max_prob":
-            confident = (logp.amax(-1) >= self._log_threshold).all(-1)  # every id of the next block
+            confident = (logp.amax(-1) >= self._log_threshold).all(-1)  # every id of the block
         else:
             confident = (-(logp.exp() * logp).sum(-1) <= self.threshold).all(-1)
         return confident if self.stop_when == "confident" else ~confident
 
     def __repr__(self) -> str:
-        return f"ConfidenceRule({self.threshold:g}, {self.measure!r}, stop_when={self.stop_when!r})"
+        return (f"ConfidenceRule({self.threshold:g}, {self.measure!r}, stop_when={self.stop_when!r}, "
+                f"reads={self.reads!r})")
 
 
 class RefinementRule(DepthRule):
@@ -144,6 +159,8 @@ class RefinementRule(DepthRule):
         threshold: ``δ``.
         lengths: the allowed lengths (default ``1, 2, 4, .. K``).
     """
+
+    reads = "drawn"  # it decodes the ids drawn so far: deciding needs no further forward pass
 
     def __init__(self, threshold: float, lengths: Sequence[int] | None = None):
         super().__init__(threshold, lengths)

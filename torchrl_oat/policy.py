@@ -71,7 +71,8 @@ TOKEN_LOG_PROB_KEY = ("vla_action", "token_log_prob")
 LOG_PROB_KEY = "action_log_prob"
 """Their sum ``[*B]``: the log-probability of the whole id sequence (TorchRL's default log-prob key)."""
 StopRule = Callable[[int, torch.Tensor, torch.Tensor], "torch.Tensor | None"]
-"""``stop(i, ids [B, i], next_logp [B, n, V']) -> ended rows [B] | None`` (see :meth:`TokenPolicy.sample`)."""
+"""``stop(i, ids [B, i], logp [B, n, V']) -> ended rows [B] | None``; ``logp`` of the next block, or of the block
+just drawn where ``stop.reads == "drawn"`` (see :meth:`TokenPolicy.sample`)."""
 FILE_FORMAT = "torchrl_oat.policy/2"
 """Version 2: the decoder is the package's :class:`~torchrl_oat.transformer.Block` (version 1 files do not load)."""
 
@@ -222,11 +223,13 @@ class TokenPolicy(TensorDictModuleBase):
             num_tokens: ``k`` (default ``K``).
             greedy: argmax instead of sampling (default: from TorchRL's exploration type).
             use_cache: the KV-cached loop (``False`` recomputes the whole prefix at each step; same ids).
-            stop: adaptive depth: called at every block boundary ``0 < i < k`` as ``stop(i, ids[:, :i], logp)``
-                with the next block's log-probabilities ``[B, n, V']`` over what sampling draws from (temperature,
-                top-k support), it returns the rows that end at ``i`` ids ``[B]`` (or ``None``: none); an ended
-                row's later ids are ``PAD`` with log-prob 0, and the loop ends when every row has (before drawing
-                any more ids). Not with a stop head, which decides itself.
+            stop: adaptive depth: called at every block boundary ``0 < i < k`` as ``stop(i, ids[:, :i], logp)``,
+                it returns the rows that end at ``i`` ids ``[B]`` (or ``None``: none); ``logp`` is the
+                log-probabilities ``[B, n, V']`` over what sampling draws from (temperature, top-k support) of the
+                next block (computing them is the next forward pass, spent even where every row stops), or with
+                ``stop.reads == "drawn"`` of the block just drawn, ids ``i - n .. i - 1`` (no pass is spent on a
+                block no row draws). An ended row's later ids are ``PAD`` with log-prob 0, and the loop ends when
+                every row has. Not with a stop head, which decides itself.
         """
         k = self.num_tokens if num_tokens is None else num_tokens
         if not 1 <= k <= self.num_tokens:
@@ -242,6 +245,7 @@ class TokenPolicy(TensorDictModuleBase):
         logps = torch.zeros(B, k, device=device)
         ended = torch.zeros(B, dtype=torch.bool, device=device)  # rows past their EOS, or stopped
         ragged = self.eos is not None or stop is not None or self.stop_head is not None
+        after_draw = stop is not None and getattr(stop, "reads", "next") == "drawn"
         x = self.embed.weight[self.bos].expand(B, min(b, k), d) + self.pos[: min(b, k)]  # [B, n, d]: the 1st block
         cache = x.new_empty(len(self.blocks), 2, B, h, k, d // h) if use_cache else None
         weights = [block.step_weights() for block in self.blocks] if use_cache else None
@@ -257,7 +261,7 @@ class TokenPolicy(TensorDictModuleBase):
                     x = block(x, mask=self.causal[: i + n, : i + n], context_kv=(mk[j], mv[j]))
             logits = self.sampling.scale(self._head(x[:, -n:], head))  # [B, n, V_out]
             support, index = self.sampling.support(logits)  # [B, n, V']
-            if stop is not None and i > 0:
+            if stop is not None and i > 0 and not after_draw:
                 rows = stop(i, ids[:, :i], support)
                 if rows is not None:
                     ended = ended | rows
@@ -283,6 +287,12 @@ class TokenPolicy(TensorDictModuleBase):
                     ended = ended | (tok[:, 0] == self.eos)
                     if ended.all():
                         break
+                if after_draw and i + n < k:  # decide on what was drawn, before the next block's pass
+                    rows = stop(i + n, ids[:, : i + n], support)
+                    if rows is not None:
+                        ended = ended | rows
+                        if ended.all():
+                            break
             if use_cache and i + n < k:  # the next block's inputs: this block's ids
                 m = min(b, k - i - n)
                 x = self.embed(tok[:, :m]) + self.pos[i + n : i + n + m]  # [B, m, d]
