@@ -67,6 +67,23 @@ def test_evaluate_agent_is_reproducible_over_fixed_episodes():
     assert not hasattr(policy, "default_num_tokens")  # k is an argument, not state
 
 
+def test_a_sampled_evaluation_depends_on_its_seed_not_on_what_ran_before():
+    """Sampled ids come from a generator seeded by the evaluation's seed, and the caller's state is restored."""
+    tok = build_tokenizer("oat", ActionNormalizer(-torch.ones(4), torch.ones(4)), 32, width=32)
+    agent = TokenAgent(tok, policy_for(tok), suite="metaworld", tasks=TASKS, num_exec=16)
+    kwargs = dict(episodes_per_task=2, num_envs=2, max_steps=48, progress=False, parallel=False)
+    torch.manual_seed(1)
+    a = evaluate_agent(agent, **kwargs)
+    after = torch.rand(3)
+    torch.manual_seed(2)
+    b = evaluate_agent(agent, **kwargs)
+    torch.manual_seed(1)
+    c = evaluate_agent(agent, seed=1, **kwargs)
+    assert a["return_by_task"] == b["return_by_task"] and a["tokens_by_decision"] == b["tokens_by_decision"]
+    assert a["return_by_task"] != c["return_by_task"], "another seed samples other ids (and other episodes)"
+    assert torch.equal(torch.rand(3), after), "the caller's generator continues as if nothing ran"
+
+
 def test_decision_latency_is_measured():
     tok = BinTokenizer(ActionNormalizer(-torch.ones(4), torch.ones(4)), horizon=4)
     policy = policy_for(tok)

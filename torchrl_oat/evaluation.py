@@ -139,7 +139,8 @@ def evaluate_agent(
         num_envs: envs stepped together (rounded up to a multiple of the number of tasks).
         num_exec: ``n``, executed actions per decision (default: the agent's).
         max_steps: simulator steps per episode (default: the suite's).
-        seed: selects the evaluation episodes.
+        seed: selects the evaluation episodes, and seeds the sampling of the ids (local collection: the
+            caller's random state is restored afterwards), so an evaluation does not depend on what ran before it.
         exploration: TorchRL exploration type (``RANDOM``: sample, as the paper; ``DETERMINISTIC``: argmax).
         parallel: ``ParallelEnv`` (one process per env) or ``SerialEnv`` (``local``).
         collector: ``local`` (waves of a ``ParallelEnv``), ``multiproc`` or ``ray`` (the same episodes on
@@ -175,7 +176,8 @@ def evaluate_agent(
                                    workers=workers, ray_address=ray_address, progress=progress)
     env = (ParallelEnv(len(factories), factories, mp_start_method="fork") if parallel
            else SerialEnv(len(factories), factories))
-    if module_device(policy).type != "cpu":
+    device = module_device(policy)
+    if device.type != "cpu":
         policy = OnDevice(policy)  # observations go to the policy's device, its outputs come back
     counts_failures = getattr(agent.tokenizer, "variable_length", False)
     wins = {task: [] for task in task_list}
@@ -185,37 +187,39 @@ def evaluate_agent(
     start = time.perf_counter()
     bar = tqdm(total=episodes_per_task * len(task_list), desc=f"eval k={prefix or '-'}", disable=not progress,
                leave=False)
-    try:
-        for first in range(0, episodes_per_task, per_wave):
-            count = min(per_wave, episodes_per_task - first)  # the last wave may repeat its last episode
-            seeds = [episode_seed(EVAL_SEED + seed, task_set.index(task), first + min(j, count - 1))
-                     for task in task_list for j in range(per_wave)]
-            td = env.reset(TensorDict({keys.RESET_SEED: torch.tensor(seeds)}, [len(seeds)]))
-            with set_exploration_type(exploration), torch.inference_mode():
-                roll = env.rollout(max_decisions, policy, tensordict=td, auto_reset=False,
-                                   break_when_any_done=False, break_when_all_done=True)
-            done = roll["next", "done"].reshape(len(seeds), -1)  # [n, T]
-            valid = (done.cumsum(1) - done.long()) == 0  # decisions up to each env's first done
-            counted = (torch.arange(len(seeds)) % per_wave < count)[:, None]  # [n, 1]: not a repeated episode
-            valid = valid & counted
-            success = (roll["next", keys.SUCCESS].reshape(len(seeds), -1) & valid).any(1)
-            tokens = tokens_used(roll, agent, prefix).reshape(len(seeds), -1)  # [n, T]
-            total = (roll["next", "reward"].reshape(len(seeds), -1) * valid).sum(1)
-            for i, task in enumerate(task_list):
-                wins[task] += success[i * per_wave : i * per_wave + count].tolist()
-                returns[task] += total[i * per_wave : i * per_wave + count].tolist()
-                used[task] += [row[v] for row, v in zip(tokens[i * per_wave : i * per_wave + count],
-                                                        valid[i * per_wave : i * per_wave + count], strict=True)]
-            decisions += int(valid.sum())
-            env_steps += int((roll["next", "step_count"].reshape(len(seeds), -1) * valid).max(1).values.sum())
-            if counts_failures:
-                agent.tokenizer.decode(roll[keys.ACTION_TOKENS_KEY][valid])
-                failures += int(agent.tokenizer.last_failed.sum())
-            bar.update(count * len(task_list))
-    finally:
-        bar.close()
-        if not env.is_closed:
-            env.close()
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else [], device_type=device.type):
+        torch.manual_seed(EVAL_SEED + seed)  # the ids sampled depend on the seed, not on what ran before
+        try:
+            for first in range(0, episodes_per_task, per_wave):
+                count = min(per_wave, episodes_per_task - first)  # the last wave may repeat its last episode
+                seeds = [episode_seed(EVAL_SEED + seed, task_set.index(task), first + min(j, count - 1))
+                         for task in task_list for j in range(per_wave)]
+                td = env.reset(TensorDict({keys.RESET_SEED: torch.tensor(seeds)}, [len(seeds)]))
+                with set_exploration_type(exploration), torch.inference_mode():
+                    roll = env.rollout(max_decisions, policy, tensordict=td, auto_reset=False,
+                                       break_when_any_done=False, break_when_all_done=True)
+                done = roll["next", "done"].reshape(len(seeds), -1)  # [n, T]
+                valid = (done.cumsum(1) - done.long()) == 0  # decisions up to each env's first done
+                counted = (torch.arange(len(seeds)) % per_wave < count)[:, None]  # [n, 1]: not a repeated episode
+                valid = valid & counted
+                success = (roll["next", keys.SUCCESS].reshape(len(seeds), -1) & valid).any(1)
+                tokens = tokens_used(roll, agent, prefix).reshape(len(seeds), -1)  # [n, T]
+                total = (roll["next", "reward"].reshape(len(seeds), -1) * valid).sum(1)
+                for i, task in enumerate(task_list):
+                    wins[task] += success[i * per_wave : i * per_wave + count].tolist()
+                    returns[task] += total[i * per_wave : i * per_wave + count].tolist()
+                    used[task] += [row[v] for row, v in zip(tokens[i * per_wave : i * per_wave + count],
+                                                            valid[i * per_wave : i * per_wave + count], strict=True)]
+                decisions += int(valid.sum())
+                env_steps += int((roll["next", "step_count"].reshape(len(seeds), -1) * valid).max(1).values.sum())
+                if counts_failures:
+                    agent.tokenizer.decode(roll[keys.ACTION_TOKENS_KEY][valid])
+                    failures += int(agent.tokenizer.last_failed.sum())
+                bar.update(count * len(task_list))
+        finally:
+            bar.close()
+            if not env.is_closed:
+                env.close()
     return _summary(wins, used, returns, env_steps, decisions, failures, time.perf_counter() - start)
 
 
