@@ -95,22 +95,13 @@ def latency_by_prefix(configs: dict, observation: TensorDict, *, rounds: int = 5
             for name, v in samples.items()}
 
 
-def mean_decision_latency(configs: dict, observations: TensorDict, *, rounds: int = 3,
-                          repeats: int = 5) -> dict[str, float]:
-    """Mean over the rows of ``observations [N]`` of each row's batch-1 :func:`latency_by_prefix` (ms)."""
-    rows = [latency_by_prefix(configs, observations[r : r + 1], rounds=rounds, repeats=repeats, warmup=1)
-            for r in range(observations.shape[0])]
-    return {name: sum(row[name] for row in rows) / len(rows) for name in configs}
-
-
 def latency_by_depth(configs: dict, observations: TensorDict, *, rounds: int = 3,
                      repeats: int = 5) -> dict[str, dict[int, float]]:
     """Per configuration, the median batch-1 wall time (ms) of its decisions by the ids each used, over the rows
     of ``observations [N]`` (round-robin as :func:`latency_by_prefix`): what a decision that ends at ``k`` ids
     costs under a rule (its tests, and the pass a rule reading the next id spends without sampling). Weighted
-    by how often a rule chose each ``k`` on its own episodes, it is the rule's mean latency there; the mean
-    over a fixed set of states (:func:`mean_decision_latency`) weights the ``k`` the rule chooses at *those*
-    states instead.
+    by how often a rule chose each ``k`` on its own episodes, it is the rule's mean latency there; the plain
+    mean over a fixed set of states would weight the ``k`` the rule chooses at *those* states instead.
 
     Examples:
         >>> import torch
