@@ -43,7 +43,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_oat import keys, report
 from torchrl_oat.agent import TokenAgent, load_agent
 from torchrl_oat.depth import ConfidenceRule, DepthRule, RefinementRule
-from torchrl_oat.evaluation import evaluate_agent
+from torchrl_oat.evaluation import EVAL_SEED, evaluate_agent
 from torchrl_oat.latency import latency_by_depth
 from torchrl_oat.stats import counts_from_eval, success_interval
 
@@ -106,9 +106,16 @@ def visited_observations(agent: TokenAgent, count: int, seed: int) -> TensorDict
     return torch.cat(rows)[:count].clone()
 
 
-def run_evaluation(args: Args, path: str, k: int) -> dict | None:
+def sampled_as(result: dict, seed: int) -> bool:
+    """Whether an evaluation sampled its ids as this benchmark's do: locally, from the generator an evaluation
+    with ``seed`` seeds (one written before evaluations seeded their sampling drew from whatever state the
+    process was in; one on workers drew from theirs: neither is comparable)."""
+    return result.get("sampling_seed") == EVAL_SEED + seed and result.get("collector") == "local"
+
+
+def run_evaluation(args: Args, path: str, k: int, seed: int) -> dict | None:
     """The ``bc_oat.py`` run's own evaluation at fixed prefix ``k`` when it is the one this benchmark would make
-    (same episodes per task, sampled ids, the task's own episode length), else ``None``."""
+    (same episodes per task, ids sampled from the same seed, the task's own episode length), else ``None``."""
     run = Path(path)
     file, results = run / "eval" / f"k{k}.json", run / "results.json"
     if not (run.is_dir() and file.exists() and results.exists()):
@@ -116,7 +123,8 @@ def run_evaluation(args: Args, path: str, k: int) -> dict | None:
     config = json.loads(results.read_text()).get("config", {})
     same = (config.get("eval_episodes") == args.episodes and not config.get("greedy", False)
             and config.get("max_steps") is None and not config.get("quick", False) and not args.quick)
-    return json.loads(file.read_text()) if same else None
+    own = json.loads(file.read_text())
+    return own if same and sampled_as(own, seed) else None
 
 
 def evaluate_run(args: Args, path: str, out: Path, learned: str | None = None) -> dict:
@@ -138,9 +146,12 @@ def evaluate_run(args: Args, path: str, out: Path, learned: str | None = None) -
     for name, (who, how) in table.items():
         file = out / f"{name}.json"
         if file.exists():
-            results[name] = json.loads(file.read_text())
-            continue
-        own = run_evaluation(args, path, how) if who is agent and not isinstance(how, DepthRule) else None
+            cached = json.loads(file.read_text())
+            if sampled_as(cached, seed):
+                results[name] = cached
+                continue
+            print(f"  {name}: {file} was sampled from another seed; evaluating again", flush=True)
+        own = run_evaluation(args, path, how, seed) if who is agent and not isinstance(how, DepthRule) else None
         if own is not None:  # bc_oat evaluated this prefix on these episodes already
             report.write_json(file, own)
             results[name] = own

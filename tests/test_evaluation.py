@@ -9,7 +9,7 @@ from torchrl_oat import keys
 from torchrl_oat.agent import ChunkAgent, TokenAgent
 from torchrl_oat.chunk_policy import ChunkPolicy
 from torchrl_oat.envs import make_env
-from torchrl_oat.evaluation import evaluate_agent, make_eval_env
+from torchrl_oat.evaluation import EVAL_SEED, evaluate_agent, make_eval_env
 from torchrl_oat.latency import decision_latency
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.policy import TokenPolicy
@@ -82,6 +82,7 @@ def test_a_sampled_evaluation_depends_on_its_seed_not_on_what_ran_before():
     assert a["return_by_task"] == b["return_by_task"] and a["tokens_by_decision"] == b["tokens_by_decision"]
     assert a["return_by_task"] != c["return_by_task"], "another seed samples other ids (and other episodes)"
     assert torch.equal(torch.rand(3), after), "the caller's generator continues as if nothing ran"
+    assert (a["sampling_seed"], c["sampling_seed"]) == (EVAL_SEED, EVAL_SEED + 1), "each records its seed"
 
 
 def test_decision_latency_is_measured():

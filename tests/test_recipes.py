@@ -429,20 +429,27 @@ def test_benchmark_depth_quick(bc_quick_run, tmp_path):
 
 
 def test_benchmark_depth_reads_the_runs_own_fixed_prefix_evaluations(tmp_path):
-    """A fixed k that bc_oat evaluated on the benchmark's episodes is read, not evaluated again; any other
-    evaluation setting (episodes, greedy, a step cap, a quick run) is not taken for it."""
+    """A fixed k that bc_oat evaluated on the benchmark's episodes, its ids sampled from the same seed, is read,
+    not evaluated again; any other evaluation setting (episodes, greedy, a step cap, a quick run, another
+    sampling seed or none recorded) is not taken for it."""
     depth = recipe("benchmark_depth")
     run_dir = tmp_path / "run"
     (run_dir / "eval").mkdir(parents=True)
-    (run_dir / "eval" / "k2.json").write_text(json.dumps({"success": 0.25}))
+    own = {"success": 0.25, "sampling_seed": depth.EVAL_SEED + 3, "collector": "local"}
     config = {"eval_episodes": 50, "greedy": False, "max_steps": None, "quick": False}
     args = depth.Args(runs=[str(run_dir)])
-    for differs, expected in (({}, {"success": 0.25}), ({"eval_episodes": 20}, None), ({"greedy": True}, None),
+    for differs, expected in (({}, own), ({"eval_episodes": 20}, None), ({"greedy": True}, None),
                               ({"max_steps": 100}, None), ({"quick": True}, None)):
+        (run_dir / "eval" / "k2.json").write_text(json.dumps(own))
         (run_dir / "results.json").write_text(json.dumps({"config": config | differs}))
-        assert depth.run_evaluation(args, str(run_dir), 2) == expected, differs
-    assert depth.run_evaluation(args, str(run_dir), 4) is None, "k = 4 was not evaluated"
-    assert depth.run_evaluation(args, str(run_dir / "agent.pt"), 2) is None, "an agent file has no evaluations"
+        assert depth.run_evaluation(args, str(run_dir), 2, seed=3) == expected, differs
+    assert depth.run_evaluation(args, str(run_dir), 2, seed=4) is None, "sampled from another seed"
+    (run_dir / "eval" / "k2.json").write_text(json.dumps(own | {"collector": "multiproc"}))
+    assert depth.run_evaluation(args, str(run_dir), 2, seed=3) is None, "sampled on workers"
+    (run_dir / "eval" / "k2.json").write_text(json.dumps({"success": 0.25}))
+    assert depth.run_evaluation(args, str(run_dir), 2, seed=3) is None, "written before sampling was seeded"
+    assert depth.run_evaluation(args, str(run_dir), 4, seed=3) is None, "k = 4 was not evaluated"
+    assert depth.run_evaluation(args, str(run_dir / "agent.pt"), 2, seed=3) is None, "an agent file has none"
 
 
 def test_benchmark_depth_prices_each_configuration_at_the_ids_it_chose_in_its_evaluation():

@@ -59,8 +59,11 @@ def split_envs(factories: Sequence, workers: int, group: int = 1) -> list[list]:
     return [list(factories[i : i + size]) for i in range(0, len(factories), size)]
 
 
-def serial_env(factories: Sequence[Callable[[], EnvBase]]) -> EnvBase:
-    """One worker's envs, stepped in its own process."""
+def serial_env(factories: Sequence[Callable[[], EnvBase]], seed: int | None = None) -> EnvBase:
+    """One worker's envs, stepped in its own process; built there, so ``seed`` (if given) seeds the torch
+    generator its policy copy samples from."""
+    if seed is not None:
+        torch.manual_seed(seed)
     return SerialEnv(len(factories), list(factories))
 
 
@@ -118,6 +121,7 @@ def make_collector(
     parallel: bool = True,
     max_traj_len: int | None = None,
     ray_address: str | None = None,
+    seed: int | None = None,
 ):
     """A TorchRL collector stepping the envs of ``factories`` with ``policy``, yielding ``trajs_per_batch``
     complete trajectories a batch (flat, ``"cat"`` layout) on the CPU.
@@ -134,6 +138,9 @@ def make_collector(
         parallel: ``local`` only: ``ParallelEnv`` (one process per env) or ``SerialEnv``.
         max_traj_len: ``ray`` only (required): the most steps (decisions) an episode can take.
         ray_address: the Ray cluster to join (default: start a local one).
+        seed: ``multiproc`` and ``ray``: worker ``w`` seeds the generator its policy samples from with
+            ``seed + w``, so what they draw depends on the seed and the number of workers, not on the process
+            (default: unseeded). ``local`` samples in this process: seed it there.
     """
     if collector not in COLLECTORS:
         raise ValueError(f"collector must be one of {', '.join(COLLECTORS)}, got {collector!r}")
@@ -146,7 +153,7 @@ def make_collector(
     shares = split_envs(factories, workers, group)
     if trajs_per_batch % workers:
         raise ValueError(f"{trajs_per_batch} trajectories a batch do not split over {workers} workers")
-    envs = [partial(serial_env, share) for share in shares]
+    envs = [partial(serial_env, share, seed=None if seed is None else seed + w) for w, share in enumerate(shares)]
     if collector == "multiproc":
         return MultiSyncCollector(envs, policy, frames_per_batch=len(factories), trajs_per_batch=trajs_per_batch,
                                   traj_format="cat", policy_device="cpu", **common)

@@ -152,9 +152,12 @@ def evaluate_agent(
     Returns:
         ``{"success": float, "success_by_task": {task: float}, "return_by_task": {task: mean episode return},
         "episodes": int, "env_steps": int,
-        "decisions": int, "decode_failures": int, "seconds": float, "mean_tokens": float,
+        "decisions": int, "decode_failures": int, "seconds": float, "sampling_seed": int, "collector": str,
+        "workers": int | None, "mean_tokens": float,
         "tokens_by_task": {task: {k: decisions}}, "tokens_by_decision": {task: [mean k of the i-th decision]}}``
-        (token counts for a ``TokenAgent``: ``k``, or what the rule chose).
+        (token counts for a ``TokenAgent``: ``k``, or what the rule chose; ids sampled from ``sampling_seed``,
+        in this process for ``local``, by ``workers`` processes each seeded from it otherwise: the draws differ
+        between collectors and worker counts).
     """
     task_set = agent.tasks
     task_list = task_set if tasks is None else resolve_tasks(agent.suite, tasks)
@@ -220,16 +223,18 @@ def evaluate_agent(
             bar.close()
             if not env.is_closed:
                 env.close()
-    return _summary(wins, used, returns, env_steps, decisions, failures, time.perf_counter() - start)
+    return _summary(wins, used, returns, env_steps, decisions, failures, time.perf_counter() - start,
+                    sampling_seed=EVAL_SEED + seed, collector="local")
 
 
 def _summary(wins: dict, used: dict, returns: dict, env_steps: int, decisions: int, failures: int,
-             seconds: float) -> dict:
+             seconds: float, *, sampling_seed: int, collector: str, workers: int | None = None) -> dict:
     by_task = {task: sum(w) / len(w) for task, w in wins.items()}
     return {"success": sum(by_task.values()) / len(by_task), "success_by_task": by_task,
             "return_by_task": {task: sum(r) / len(r) for task, r in returns.items()},
             "episodes": sum(len(w) for w in wins.values()), "env_steps": env_steps, "decisions": decisions,
-            "decode_failures": failures, "seconds": seconds, **token_counts(used)}
+            "decode_failures": failures, "seconds": seconds, "sampling_seed": sampling_seed, "collector": collector,
+            "workers": workers, **token_counts(used)}
 
 
 def _evaluate_collected(agent, policy, task_list, factories, *, per_wave, episodes_per_task, seed, prefix,
@@ -245,7 +250,8 @@ def _evaluate_collected(agent, policy, task_list, factories, *, per_wave, episod
             wanted |= {s: (task, j) for s, j in zip(lists[-1], range(w, episodes_per_task, per_wave), strict=True)}
     envs = [partial(scheduled_env, factory, seeds) for factory, seeds in zip(factories, lists, strict=True)]
     runner = make_collector(envs, policy, trajs_per_batch=len(envs), collector=collector, workers=workers,
-                            exploration=exploration, max_traj_len=max_decisions, ray_address=ray_address)
+                            seed=EVAL_SEED + seed, exploration=exploration, max_traj_len=max_decisions,
+                            ray_address=ray_address)
     episodes: dict[int, tuple] = {}  # reset seed -> (success, ids per decision, simulator steps, failures)
     counts_failures = getattr(agent.tokenizer, "variable_length", False)
     bar = tqdm(total=len(wanted), desc=f"eval k={prefix or '-'} ({collector})", disable=not progress, leave=False)
@@ -279,7 +285,7 @@ def _evaluate_collected(agent, policy, task_list, factories, *, per_wave, episod
         returns[task].append(total)
     return _summary(wins, used, returns, sum(e[2] for e in episodes.values()),
                     sum(len(e[1]) for e in episodes.values()), sum(e[3] for e in episodes.values()),
-                    time.perf_counter() - start)
+                    time.perf_counter() - start, sampling_seed=EVAL_SEED + seed, collector=collector, workers=workers)
 
 
 def tokens_used(roll: TensorDict, agent, prefix: int | None) -> torch.Tensor:

@@ -214,7 +214,8 @@ def finetune(
     collector = make_collector(rollout_factories(agent, task_list, cfg, seed=seed, start=record["iteration"]),
                                acting, trajs_per_batch=cfg.trajs_per_iter, collector=cfg.collector,
                                workers=cfg.workers, group=group_size(cfg), device=device, parallel=cfg.parallel,
-                               max_traj_len=max_decisions, ray_address=cfg.ray_address)
+                               max_traj_len=max_decisions, ray_address=cfg.ray_address,
+                               seed=episode_seed(RL_SEED + seed, 0, record["iteration"]))  # the workers' sampling
     bar = tqdm(total=cfg.iterations, initial=record["iteration"], desc=f"rl {cfg.algo} k={k}",
                disable=not cfg.progress)
     tick = time.perf_counter()
