@@ -177,6 +177,17 @@ def evaluate_agent(
                                    episodes_per_task=episodes_per_task, seed=seed, prefix=prefix,
                                    max_decisions=max_decisions, exploration=exploration, collector=collector,
                                    workers=workers, ray_address=ray_address, progress=progress)
+    return _evaluate_waves(agent, policy, task_list, factories, per_wave=per_wave,
+                           episodes_per_task=episodes_per_task, seed=seed, prefix=prefix, max_decisions=max_decisions,
+                           exploration=exploration, parallel=parallel, progress=progress)
+
+
+def _evaluate_waves(agent, policy, task_list, factories, *, per_wave, episodes_per_task, seed, prefix, max_decisions,
+                    exploration, parallel, progress) -> dict:
+    """:func:`evaluate_agent` on the local collector: waves of ``per_wave`` episodes of each task, stepped by one
+    ``ParallelEnv`` (or ``SerialEnv``) with ``policy`` acting in this process, its ids sampled from a generator
+    seeded by ``seed`` (the caller's random state is restored afterwards)."""
+    task_set = agent.tasks
     env = (ParallelEnv(len(factories), factories, mp_start_method="fork") if parallel
            else SerialEnv(len(factories), factories))
     device = module_device(policy)
