@@ -147,26 +147,18 @@ def test_a_killed_worker_stops_the_collection_with_an_error_that_names_it(agent)
         collector.shutdown()
 
 
-def test_a_sampled_evaluation_on_workers_depends_on_its_seed_not_on_the_caller():
+def test_a_sampled_evaluation_on_workers_depends_on_its_seed_not_on_the_caller(agent):
     """The workers seed the generator their policy copies sample from: the same seed draws the same ids whatever
     state the calling process is in, and the caller's generator is left alone."""
     kwargs = dict(episodes_per_task=2, num_envs=4, max_steps=24, progress=False, collector="multiproc", workers=2)
     torch.manual_seed(1)
-    a = evaluate_agent(agent_for_sampling(), **kwargs)
+    a = evaluate_agent(agent, **kwargs)
     after = torch.rand(3)
     torch.manual_seed(2)
-    b = evaluate_agent(agent_for_sampling(), **kwargs)
+    b = evaluate_agent(agent, **kwargs)
     assert a["return_by_task"] == b["return_by_task"]
     assert (a["sampling_seed"], a["collector"], a["workers"]) == (b["sampling_seed"], "multiproc", 2)
     torch.manual_seed(1)
-    evaluate_agent(agent_for_sampling(), **kwargs)
+    evaluate_agent(agent, **kwargs)
     assert torch.equal(torch.rand(3), after), "the caller's generator continues as if nothing ran"
 
-
-def agent_for_sampling():
-    """A policy whose sampled chunks move the arm a lot (so the returns show which ids were drawn)."""
-    torch.manual_seed(0)
-    tok = BinTokenizer(ActionNormalizer(-torch.ones(4), torch.ones(4)), horizon=8, num_bins=4)
-    policy = TokenPolicy(obs_dim=39, num_tasks=2, vocab_size=tok.vocab_size, num_tokens=tok.num_tokens, width=16,
-                         depth=1).eval()
-    return TokenAgent(tok, policy, suite="metaworld", tasks=TASKS, num_exec=8)
