@@ -150,7 +150,8 @@ def evaluate_run(args: Args, path: str, out: Path, learned: str | None = None) -
             if sampled_as(cached, seed):
                 results[name] = cached
                 continue
-            print(f"  {name}: {file} was sampled from another seed; evaluating again", flush=True)
+            print(f"  {name}: {file} was not sampled as this benchmark samples (locally, from the run's seed); "
+                  "evaluating again", flush=True)
         own = run_evaluation(args, path, how, seed) if who is agent and not isinstance(how, DepthRule) else None
         if own is not None:  # bc_oat evaluated this prefix on these episodes already
             report.write_json(file, own)
