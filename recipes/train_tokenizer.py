@@ -5,7 +5,8 @@
 
 Learned tokenizers (oat, oatx, quest, faster) train with the package's fit loop: bf16 autocast where the
 hardware computes bf16, EMA weights, a CSV log next to the output, and an atomic checkpoint that ``--resume``
-continues from. Started by
+continues from. At the end it prints the validation MSE by prefix length and writes it, with the training
+time and the machine, to a JSON file beside the tokenizer (``oat.pt`` -> ``oat.json``). Started by
 ``torchrun --nproc-per-node N recipes/train_tokenizer.py ...`` the same command trains data-parallel (the
 batch is split over the ranks; rank 0 writes the checkpoint, the log and the tokenizer).
 """
@@ -13,6 +14,7 @@ batch is split over the ranks; rank 0 writes the checkpoint, the log and the tok
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,11 +22,13 @@ import torch
 import tyro
 from torchrl.record.loggers import CSVLogger
 
-from torchrl_oat import distributed
+from torchrl_oat import distributed, keys, metrics, report
 from torchrl_oat.config import parse_fields
 from torchrl_oat.demos import load_demos
+from torchrl_oat.device import module_device
 from torchrl_oat.tokenizer_training import train_config, train_tokenizer
 from torchrl_oat.tokenizers.factory import KINDS
+from torchrl_oat.training import checkpoint_seconds
 from torchrl_oat.windows import DemoWindows
 
 
@@ -76,13 +80,22 @@ def main(args: Args) -> None:
     except ValueError as err:
         raise SystemExit(f"--fields: {err}") from None
     logger = CSVLogger(exp_name=out.stem, log_dir=str(out.parent / "logs")) if distributed.is_main() else None
+    checkpoint = out.with_name(out.name + ".ckpt")
+    tick = time.perf_counter() - (checkpoint_seconds(checkpoint) if args.resume else 0.0)
     tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
-                          checkpoint=out.with_name(out.name + ".ckpt"), resume=args.resume, logger=logger,
-                          device=device, **model)
+                          checkpoint=checkpoint, resume=args.resume, logger=logger, device=device, **model)
+    seconds = time.perf_counter() - tick
     if distributed.is_main():
         tok.save(out)
         print(f"{args.tokenizer}: K={tok.num_tokens} V={tok.vocab_size} -> {out}"
               + (f" ({distributed.world_size()} ranks)" if distributed.active() else ""))
+        val = tok.normalizer.normalize(windows.val[keys.ACTION_CHUNK_KEY].to(module_device(tok)))
+        mse = metrics.mse_by_prefix(tok, val)
+        print("validation MSE by prefix: " + ", ".join(f"k={k}: {v:.4f}" for k, v in mse.items()))
+        report.write_json(out.with_suffix(".json"), {
+            "kind": tok.kind, "num_tokens": tok.num_tokens, "vocab_size": tok.vocab_size, "seed": args.seed,
+            "demos": args.demos, "fields": model, "overrides": overrides, "train_seconds": seconds,
+            "val_windows": int(val.shape[0]), "val_mse_by_prefix": mse, "machine": report.machine()})
     distributed.shutdown()
 
 

@@ -79,7 +79,12 @@ def tokenizer_files(mw_demos_dir, tmp_path_factory):
         path = out / f"{kind}.pt"
         flags = ("--tokenizer", kind, "--demos", str(mw_demos_dir), "--out", str(path), "--quick")
         printed = run("recipes/train_tokenizer.py", *flags) if kind == "oat" else here("train_tokenizer", *flags)
-        assert f"{kind}: K=" in printed and path.exists()
+        assert f"{kind}: K=" in printed and "validation MSE by prefix: k=" in printed and path.exists()
+        summary = json.loads(path.with_suffix(".json").read_text())  # what was printed, kept beside the file
+        assert summary["kind"] == kind and summary["val_windows"] > 0 and summary["train_seconds"] >= 0
+        assert all(v >= 0 for v in summary["val_mse_by_prefix"].values())
+        if kind == "oat":
+            assert list(summary["val_mse_by_prefix"]) == ["1", "2", "4", "8"]
         files.append(path)
     return files
 
