@@ -98,6 +98,9 @@ class Args:
     """Actions executed per decision (of the 32 in a chunk)."""
     greedy: bool = False
     """Evaluate with argmax ids (TorchRL DETERMINISTIC) instead of sampling (temperature 1, top-k 10, the paper)."""
+    greedy_after: int | None = None
+    """Evaluate drawing only the first m ids of each decision, the later ones by argmax (coarse-to-fine decoding;
+    default: all drawn)."""
     seed: int = 0
     """Seeds the demos, training and the evaluation episodes."""
     device: str = "cpu"
@@ -135,6 +138,10 @@ def main(args: Args) -> dict:
         make_config(TokenPolicyConfig, None, policy_fields, "the token policy")
     except ValueError as err:
         raise SystemExit(f"--policy-fields: {err}") from None
+    if args.greedy_after is not None and (args.tokenizer == "none" or args.greedy or args.greedy_after < 0):
+        raise SystemExit("--greedy-after takes a count of ids >= 0, for a token policy sampling its ids (not with "
+                         f"--tokenizer none or --greedy); got {args.greedy_after} with --tokenizer {args.tokenizer}"
+                         + (" --greedy" if args.greedy else ""))
     if policy_fields and args.tokenizer == "none":
         raise SystemExit("--policy-fields applies to token policies, not --tokenizer none")
     if args.code_smoothing and (args.tokenizer == "none" or not REGISTRY[args.tokenizer].lattice_ids):
@@ -211,6 +218,8 @@ def main(args: Args) -> dict:
                        "val_mse_by_prefix": mse}
         print(f"tokenizer {tok.kind}: K={tok.num_tokens}, V={tok.vocab_size}; validation MSE by prefix: "
               + ", ".join(f"k={k}: {v:.4f}" for k, v in mse.items()))
+        if args.greedy_after is not None and args.greedy_after > tok.num_tokens:
+            raise SystemExit(f"--greedy-after {args.greedy_after} exceeds the tokenizer's {tok.num_tokens} ids")
 
     # 3. policy
     policy_cls = ChunkPolicy if tok is None else TokenPolicy
@@ -241,16 +250,18 @@ def main(args: Args) -> dict:
     # 4. closed-loop evaluation per prefix length, and latency at batch 1
     prefixes = (metrics.prefix_lengths_for(tok, args.prefixes) if tok is not None else []) or [None]
     exploration = ExplorationType.DETERMINISTIC if args.greedy else ExplorationType.RANDOM
+    decoding = "-greedy" if args.greedy else "" if args.greedy_after is None else f"-greedy-after{args.greedy_after}"
     evals = {}
     for k in prefixes:
         name = str(k or (tok.num_tokens if tok is not None else "chunk"))
-        path = out / "eval" / f"k{name}.json"
+        path = out / "eval" / f"k{name}{decoding}.json"
         if path.exists():
             evals[name] = json.loads(path.read_text())
         else:
             evals[name] = evaluate_agent(
                 agent, prefix=k, episodes_per_task=args.eval_episodes, num_envs=args.num_envs, seed=args.seed,
-                max_steps=args.max_steps, exploration=exploration, collector=args.collector, workers=args.workers,
+                max_steps=args.max_steps, exploration=exploration, greedy_after=args.greedy_after,
+                collector=args.collector, workers=args.workers,
                 parallel=not args.quick)  # quick: no env processes
             report.write_json(path, evals[name])
         logger.log_scalar("eval/success", evals[name]["success"], step=int(k or 0))
@@ -259,7 +270,7 @@ def main(args: Args) -> dict:
     # open loop: the agent's chunks against the expert's on the validation windows (seconds, no simulator)
     units = ActionNormalizer.fit(windows.train_actions)
     open_loop = {name: open_loop_error(agent, windows.val, normalizer=units, prefix=k, exploration=exploration,
-                                       seed=args.seed)
+                                       greedy_after=args.greedy_after, seed=args.seed)
                  for name, k in zip(evals, prefixes, strict=True)} if windows.val.shape[0] else {}
     obs = windows.val[:1].select(keys.OBS_HISTORY, keys.TASK)
     torch.set_num_threads(1)  # batch-1 decisions are op-overhead bound: one thread is fastest here

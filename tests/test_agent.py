@@ -77,6 +77,11 @@ def test_actor_leaves_the_agent_unchanged_and_checks_the_prefix():
         agent.actor(prefix=9)
     with pytest.raises(ValueError, match="exactly"):
         token_agent("bin").actor(prefix=2)  # Bin decodes only its full length
+    assert agent.actor(prefix=4, greedy_after=1).greedy_after == 1 and agent.actor(prefix=4).greedy_after is None
+    from torchrl_oat.depth import ConfidenceRule
+
+    with pytest.raises(ValueError, match="not to a depth rule"):
+        agent.actor(depth=ConfidenceRule(0.5), greedy_after=1)
 
 
 def test_agent_env_rolls_out_with_any_prefix_and_rejects_foreign_tasks():
@@ -102,6 +107,8 @@ def test_chunk_agent_has_no_prefix_and_round_trips(tmp_path):
     assert torch.equal(loaded.actor()(td.clone())[chunk], agent.actor()(td.clone())[chunk])
     with pytest.raises(ValueError, match="prefix must be None"):
         agent.actor(prefix=2)
+    with pytest.raises(ValueError, match="no ids to take greedily"):
+        agent.actor(greedy_after=1)
 
 
 def test_bad_agents_and_old_files_are_refused(tmp_path):

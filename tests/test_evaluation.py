@@ -85,6 +85,17 @@ def test_a_sampled_evaluation_depends_on_its_seed_not_on_what_ran_before():
     assert (a["sampling_seed"], c["sampling_seed"]) == (EVAL_SEED, EVAL_SEED + 1), "each records its seed"
 
 
+def test_greedy_after_zero_evaluates_as_the_argmax_and_all_ids_as_sampling():
+    tok = BinTokenizer(ActionNormalizer(-torch.ones(4), torch.ones(4)), horizon=16)  # every id moves the arm
+    agent = TokenAgent(tok, policy_for(tok), suite="metaworld", tasks=TASKS, num_exec=16)
+    kwargs = dict(episodes_per_task=2, num_envs=2, max_steps=48, progress=False, parallel=False)
+    argmax = evaluate_agent(agent, exploration=ExplorationType.DETERMINISTIC, **kwargs)
+    sampled = evaluate_agent(agent, **kwargs)
+    assert evaluate_agent(agent, greedy_after=0, **kwargs)["return_by_task"] == argmax["return_by_task"]
+    assert evaluate_agent(agent, greedy_after=64, **kwargs)["return_by_task"] == sampled["return_by_task"]
+    assert argmax["return_by_task"] != sampled["return_by_task"]
+
+
 def test_decision_latency_is_measured():
     tok = BinTokenizer(ActionNormalizer(-torch.ones(4), torch.ones(4)), horizon=4)
     policy = policy_for(tok)

@@ -51,7 +51,7 @@ class Oracle(TensorDictModuleBase):
 def test_an_agent_that_writes_the_demo_ids_has_only_the_code_error():
     agent, w = token_agent(), windows()
     ids = OATTokenize(agent.tokenizer)(w.clone()).get(keys.ACTION_TOKENS_KEY)
-    agent.actor = lambda prefix=None: Oracle(ids, prefix or 8)
+    agent.actor = lambda prefix=None, greedy_after=None: Oracle(ids, prefix or 8)
     for k in (2, 8):
         err = open_loop_error(agent, w, normalizer=UNITS, prefix=k)
         assert err["executed_mse"] == pytest.approx(err["code_executed_mse"], rel=1e-5)

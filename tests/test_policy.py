@@ -74,6 +74,28 @@ def test_random_mode_samples_and_is_seeded():
     assert torch.equal(a, b) and not torch.equal(a, c)
 
 
+@pytest.mark.parametrize("block_size", [1, 4])
+def test_greedy_after_draws_the_first_ids_and_takes_the_argmax_after_them(block_size):
+    policy = small(vocab=50, block_size=block_size)
+    draw = {}
+    for m in (None, 0, 2, 8):
+        torch.manual_seed(5)
+        draw[m] = policy.sample(obs(16), greedy=False, greedy_after=m)[0]
+    greedy = policy.sample(obs(16), greedy=True)[0]
+    assert torch.equal(draw[0], greedy) and torch.equal(draw[8], draw[None])
+    ids = draw[2]
+    assert torch.equal(ids[:, :2], draw[None][:, :2]), "the first ids are drawn from the same random stream"
+    assert not torch.equal(ids, draw[None]) and not torch.equal(ids, greedy)
+    logits = policy.logits(obs(16).set(keys.ACTION_TOKENS_KEY, ids))
+    assert torch.equal(logits[:, 2:].argmax(-1), ids[:, 2:]), "each later id is the argmax given the ids before it"
+    with set_exploration_type(ExplorationType.RANDOM):
+        torch.manual_seed(5)
+        assert torch.equal(policy.with_prefix(8, greedy_after=2)(obs(16))[keys.ACTION_TOKENS_KEY], ids)
+    for bad in (-1, 9):
+        with pytest.raises(ValueError, match="greedy_after must be in"):
+            policy.with_prefix(8, greedy_after=bad)
+
+
 @pytest.mark.parametrize("variable_length", [False, True])
 def test_sampled_log_prob_equals_get_dist(variable_length):
     policy = small(variable_length=variable_length)

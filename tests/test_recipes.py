@@ -279,7 +279,11 @@ def test_bc_oat_quick_on_dm_control(tmp_path):
                                                 "--policy-fields applies to token policies"),
                                                (["--tokenizer", "bin", "--code-smoothing", "0.1"],
                                                 "--code-smoothing needs FSQ ids"),
-                                               (["--code-smoothing", "2"], "must lie in [0, 1]")])
+                                               (["--code-smoothing", "2"], "must lie in [0, 1]"),
+                                               (["--tokenizer", "none", "--greedy-after", "1"],
+                                                "--greedy-after takes a count of ids >= 0, for a token policy"),
+                                               (["--greedy", "--greedy-after", "1"], "not with --tokenizer none or"),
+                                               (["--greedy-after", "-1"], "--greedy-after takes a count")])
 def test_bc_oat_rejects_bad_flags(tmp_path, flags, message):
     assert message in refusal("bc_oat", *flags, "--out", str(tmp_path))
     assert not any(tmp_path.iterdir()), "a refused run writes nothing"

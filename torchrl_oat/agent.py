@@ -6,7 +6,8 @@ raw chunks). Both carry the suite and task set they were trained for, the action
 the observation history, and behind one protocol:
 
 - ``actor(prefix=k)``: a TensorDict module that decides with ``k`` ids (changes nothing in the agent);
-  ``actor(depth=rule)`` decides how many per decision (:mod:`torchrl_oat.depth`);
+  ``actor(depth=rule)`` decides how many per decision (:mod:`torchrl_oat.depth`); ``actor(k, greedy_after=m)``
+  draws the first ``m`` ids and takes the argmax after them (coarse-to-fine decoding);
 - ``env_transform(...)``: the transform to append to an env (ids → chunk → executed actions);
 - ``make_env(task, ...)``: a ready env for one task (observation history, the transform);
 - ``chunk(decision)``: the chunk a decision stands for (ids decoded, or the raw chunk);
@@ -140,17 +141,20 @@ class TokenAgent(Agent):
     def check_prefix(self, prefix: int | None) -> None:
         self.tokenizer.check_prefix(prefix)
 
-    def actor(self, prefix: int | None = None, depth=None) -> TensorDictModuleBase:
+    def actor(self, prefix: int | None = None, depth=None, greedy_after: int | None = None) -> TensorDictModuleBase:
         """The policy deciding with ``prefix`` ids (default all ``K``), or under the adaptive-depth rule
         ``depth`` (a :class:`~torchrl_oat.depth.DepthRule`: ragged ids ``[*B, K]``, the length used at
-        ``("vla_action", "depth")``)."""
+        ``("vla_action", "depth")``). ``greedy_after = m``: the ids after the first ``m`` are the argmax
+        (:meth:`~torchrl_oat.policy.TokenPolicy.sample`; TorchRL's ``DETERMINISTIC`` takes every id by argmax)."""
         self.check_prefix(prefix)
         if depth is None:
-            return self.policy.with_prefix(prefix)
+            return self.policy.with_prefix(prefix, greedy_after)
         from torchrl_oat.depth import AdaptiveActor
 
         if prefix is not None:
             raise ValueError(f"give a prefix or a depth rule, not both (prefix={prefix}, depth={depth})")
+        if greedy_after is not None:
+            raise ValueError("greedy_after applies to a fixed prefix, not to a depth rule")
         return AdaptiveActor(self.policy, depth, tokenizer=self.tokenizer, num_exec=self.num_exec)
 
     def chunk(self, decision: TensorDictBase) -> torch.Tensor:
@@ -185,10 +189,12 @@ class ChunkAgent(Agent):
         if prefix is not None:
             raise ValueError(f"a ChunkAgent writes whole chunks: prefix must be None, got {prefix}")
 
-    def actor(self, prefix: int | None = None, depth=None) -> TensorDictModuleBase:
+    def actor(self, prefix: int | None = None, depth=None, greedy_after: int | None = None) -> TensorDictModuleBase:
         self.check_prefix(prefix)
         if depth is not None:
             raise ValueError("a ChunkAgent writes whole chunks: it has no adaptive depth")
+        if greedy_after is not None:
+            raise ValueError("a ChunkAgent writes whole chunks: it has no ids to take greedily (greedy_after)")
         return self.policy
 
     def chunk(self, decision: TensorDictBase) -> torch.Tensor:

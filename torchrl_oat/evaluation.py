@@ -119,6 +119,7 @@ def evaluate_agent(
     max_steps: int | None = None,
     seed: int = 0,
     exploration: ExplorationType = ExplorationType.RANDOM,
+    greedy_after: int | None = None,
     parallel: bool = True,
     collector: str = "local",
     workers: int = 2,
@@ -142,6 +143,8 @@ def evaluate_agent(
         seed: selects the evaluation episodes, and seeds the sampling of the ids (local collection: the
             caller's random state is restored afterwards), so an evaluation does not depend on what ran before it.
         exploration: TorchRL exploration type (``RANDOM``: sample, as the paper; ``DETERMINISTIC``: argmax).
+        greedy_after: ``RANDOM`` draws only the first so many ids of each decision, the later ones are the argmax
+            (coarse-to-fine decoding, :meth:`~torchrl_oat.policy.TokenPolicy.sample`; ``None``: all drawn).
         parallel: ``ParallelEnv`` (one process per env) or ``SerialEnv`` (``local``).
         collector: ``local`` (waves of a ``ParallelEnv``), ``multiproc`` or ``ray`` (the same episodes on
             TorchRL's multi-process or Ray collectors, :mod:`torchrl_oat.collectors`).
@@ -163,7 +166,7 @@ def evaluate_agent(
     task_list = task_set if tasks is None else resolve_tasks(agent.suite, tasks)
     if not set(task_list) <= set(task_set):
         raise ValueError(f"tasks {task_list} are not all in the agent's task set {task_set}")
-    policy = agent.actor(prefix, depth)  # checks k; decides with k ids without changing the agent
+    policy = agent.actor(prefix, depth, greedy_after)  # checks k; decides with k ids without changing the agent
     agent = on_cpu(agent)
     num_exec = num_exec or agent.num_exec
     per_wave = max(1, -(-num_envs // len(task_list)))  # envs per task in a wave

@@ -43,8 +43,8 @@ from torchrl_oat.transforms import OATTokenize
 
 
 def open_loop_error(agent, windows: TensorDictBase, *, normalizer: ActionNormalizer, prefix: int | None = None,
-                    exploration: ExplorationType = ExplorationType.RANDOM, seed: int = 0,
-                    batch: int = 1024) -> dict:
+                    exploration: ExplorationType = ExplorationType.RANDOM, greedy_after: int | None = None,
+                    seed: int = 0, batch: int = 1024) -> dict:
     """The agent's open-loop error on demo ``windows``.
 
     Args:
@@ -55,6 +55,7 @@ def open_loop_error(agent, windows: TensorDictBase, *, normalizer: ActionNormali
             compared).
         prefix: ``k``, the ids a decision uses (``None``: all ``K``; must be ``None`` for a ``ChunkAgent``).
         exploration: ``RANDOM`` samples as evaluation does; ``DETERMINISTIC`` takes the argmax.
+        greedy_after: ``RANDOM`` draws only the first so many ids, the later ones are the argmax (``None``: all).
         seed: seeds the sampling (the global RNG is restored afterwards).
         batch: windows decided together.
 
@@ -71,7 +72,7 @@ def open_loop_error(agent, windows: TensorDictBase, *, normalizer: ActionNormali
     missing = [k for k in (keys.OBS_HISTORY, keys.TASK, keys.ACTION_CHUNK_KEY) if k not in windows.keys(True)]
     if missing:
         raise ValueError(f"the windows lack {missing}")
-    actor, device, steps = agent.actor(prefix=prefix), module_device(agent.policy), agent.num_exec
+    actor, device, steps = agent.actor(prefix, greedy_after=greedy_after), module_device(agent.policy), agent.num_exec
     tok = agent.tokenizer
     tokenize = OATTokenize(tok) if tok is not None else None
     sums: dict[str, torch.Tensor] = {}

@@ -215,7 +215,8 @@ class TokenPolicy(TensorDictModuleBase):
     # -- sampling ------------------------------------------------------------------------------------
     @torch.no_grad()
     def sample(self, td: TensorDictBase, num_tokens: int | None = None, *, greedy: bool | None = None,
-               use_cache: bool = True, stop: StopRule | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+               use_cache: bool = True, stop: StopRule | None = None,
+               greedy_after: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Sample ``k`` ids per observation: (ids ``[B, k]``, per-token log-probs ``[B, k]``), batch flattened.
 
         Args:
@@ -230,12 +231,17 @@ class TokenPolicy(TensorDictModuleBase):
                 ``stop.reads == "drawn"`` of the block just drawn, ids ``i - n .. i - 1`` (no pass is spent on a
                 block no row draws). An ended row's later ids are ``PAD`` with log-prob 0, and the loop ends when
                 every row has. Not with a stop head, which decides itself.
+            greedy_after: coarse-to-fine decoding: ids ``0 .. m-1`` are drawn, every later one is the argmax
+                (``m = greedy_after``; ``None``: all drawn). For an ordered tokenizer the first ids choose the
+                chunk's mode and the later ones only refine it, so their sampling noise is pure error.
         """
         k = self.num_tokens if num_tokens is None else num_tokens
         if not 1 <= k <= self.num_tokens:
             raise ValueError(f"num_tokens must be in [1, {self.num_tokens}], got {k}")
         if greedy is None:
             greedy = exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE)
+        if greedy_after is not None and not 0 <= greedy_after <= self.num_tokens:
+            raise ValueError(f"greedy_after must be in [0, {self.num_tokens}] or None, got {greedy_after}")
         if stop is not None and self.stop_head is not None:
             raise ValueError("this policy has a learned stop head: it decides its own depth, not a depth rule")
         mk, mv = self._memory(td)
@@ -275,7 +281,12 @@ class TokenPolicy(TensorDictModuleBase):
                 ended = ended | halt
                 if ended.all():
                     break
-            tok, logp = self.sampling.pick(support, index, greedy)  # [B, n]
+            tail = greedy or (greedy_after is not None and i >= greedy_after)  # the whole block is argmax
+            tok, logp = self.sampling.pick(support, index, tail)  # [B, n]
+            if not tail and greedy_after is not None and i + n > greedy_after:  # a block across the boundary
+                late = torch.arange(i, i + n, device=device) >= greedy_after  # [n]
+                best, best_logp = self.sampling.pick(support, index, True)
+                tok, logp = torch.where(late, best, tok), torch.where(late, best_logp, logp)
             if go is not None:
                 logp[:, 0] += go
             if not ragged:  # fixed length: no sequence ends early
@@ -300,14 +311,15 @@ class TokenPolicy(TensorDictModuleBase):
             ids = ids.masked_fill(ids == self.eos, PAD)  # the tokenizer's own end marker
         return ids, logps
 
-    def forward(self, tensordict: TensorDictBase, num_tokens: int | None = None) -> TensorDictBase:
+    def forward(self, tensordict: TensorDictBase, num_tokens: int | None = None,
+                greedy_after: int | None = None) -> TensorDictBase:
         """Write ids, per-token log-probs and their sum for the observations in ``tensordict``.
 
-        ``num_tokens``: the prefix ``k`` (default all ``K``); :meth:`with_prefix` gives a module that always
-        uses one, for an env rollout or a collector.
+        ``num_tokens``: the prefix ``k`` (default all ``K``); ``greedy_after``: see :meth:`sample`;
+        :meth:`with_prefix` gives a module that always uses them, for an env rollout or a collector.
         """
         batch = tensordict.batch_size
-        ids, logps = self.sample(tensordict, num_tokens)
+        ids, logps = self.sample(tensordict, num_tokens, greedy_after=greedy_after)
         tensordict.set(keys.ACTION_TOKENS_KEY, ids.reshape(*batch, -1))
         tensordict.set(TOKEN_LOG_PROB_KEY, logps.reshape(*batch, -1))
         tensordict.set(LOG_PROB_KEY, logps.sum(-1).reshape(batch))
@@ -327,11 +339,14 @@ class TokenPolicy(TensorDictModuleBase):
             raise RuntimeError(f"with_stop_head: unexpected state mismatch (missing {missing}, extra {unexpected})")
         return policy.to(self.pos.device).train(self.training)
 
-    def with_prefix(self, prefix: int | None) -> PrefixActor:
-        """This policy deciding with ``prefix`` ids (``None``: all ``K``); the policy itself is not changed."""
+    def with_prefix(self, prefix: int | None, greedy_after: int | None = None) -> PrefixActor:
+        """This policy deciding with ``prefix`` ids (``None``: all ``K``), the ids after the first
+        ``greedy_after`` taken by argmax (:meth:`sample`); the policy itself is not changed."""
         if prefix is not None and not 1 <= prefix <= self.num_tokens:
             raise ValueError(f"num_tokens must be in [1, {self.num_tokens}], got {prefix}")
-        return PrefixActor(self, prefix)
+        if greedy_after is not None and not 0 <= greedy_after <= self.num_tokens:
+            raise ValueError(f"greedy_after must be in [0, {self.num_tokens}] or None, got {greedy_after}")
+        return PrefixActor(self, prefix, greedy_after)
 
     # -- persistence ---------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
@@ -345,12 +360,12 @@ class TokenPolicy(TensorDictModuleBase):
 
 
 class PrefixActor(Wrapper):
-    """A :class:`TokenPolicy` deciding with a fixed prefix ``k`` (shares the policy's weights, changes nothing;
-    attributes fall through to the policy)."""
+    """A :class:`TokenPolicy` deciding with a fixed prefix ``k`` (and, with ``greedy_after``, argmax ids after
+    the first so many; shares the policy's weights, changes nothing; attributes fall through to the policy)."""
 
-    def __init__(self, policy: TokenPolicy, prefix: int | None):
+    def __init__(self, policy: TokenPolicy, prefix: int | None, greedy_after: int | None = None):
         super().__init__(policy)
-        self.prefix = prefix
+        self.prefix, self.greedy_after = prefix, greedy_after
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self.module(tensordict, num_tokens=self.prefix)
+        return self.module(tensordict, num_tokens=self.prefix, greedy_after=self.greedy_after)
