@@ -240,8 +240,7 @@ class TokenPolicy(TensorDictModuleBase):
             raise ValueError(f"num_tokens must be in [1, {self.num_tokens}], got {k}")
         if greedy is None:
             greedy = exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE)
-        if greedy_after is not None and not 0 <= greedy_after <= self.num_tokens:
-            raise ValueError(f"greedy_after must be in [0, {self.num_tokens}] or None, got {greedy_after}")
+        self._check_greedy_after(greedy_after)
         if stop is not None and self.stop_head is not None:
             raise ValueError("this policy has a learned stop head: it decides its own depth, not a depth rule")
         mk, mv = self._memory(td)
@@ -344,9 +343,12 @@ class TokenPolicy(TensorDictModuleBase):
         ``greedy_after`` taken by argmax (:meth:`sample`); the policy itself is not changed."""
         if prefix is not None and not 1 <= prefix <= self.num_tokens:
             raise ValueError(f"num_tokens must be in [1, {self.num_tokens}], got {prefix}")
+        self._check_greedy_after(greedy_after)
+        return PrefixActor(self, prefix, greedy_after)
+
+    def _check_greedy_after(self, greedy_after: int | None) -> None:
         if greedy_after is not None and not 0 <= greedy_after <= self.num_tokens:
             raise ValueError(f"greedy_after must be in [0, {self.num_tokens}] or None, got {greedy_after}")
-        return PrefixActor(self, prefix, greedy_after)
 
     # -- persistence ---------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> None:
