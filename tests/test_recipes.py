@@ -310,8 +310,9 @@ def test_benchmark_oat_budget_recipe(mw_demos_dir, tmp_path):
 
 def test_benchmark_latency_recipe(tmp_path):
     out = tmp_path / "latency.json"
+    # --compiled with no block size: compiling the default-size models takes minutes (test_compiled covers it)
     stdout = run("recipes/benchmark_latency.py", "--rounds", "1", "--repeats", "2", "--batches", "1", "2",
-                 "--out", str(out))
+                 "--compiled", "--out", str(out))
     results = json.loads(out.read_text())
     assert set(results["latency_ms"]) == {"batch1", "batch2"}
     names = {"oat1", "oat2", "oat4", "oat8", "oat8-b2", "oat8-b4", "oat8-b8", "faster8", "faster8-b4", "bin"}

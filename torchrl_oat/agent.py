@@ -7,10 +7,11 @@ the observation history, and behind one protocol:
 
 - ``actor(prefix=k)``: a TensorDict module that decides with ``k`` ids (changes nothing in the agent);
   ``actor(depth=rule)`` decides how many per decision (:mod:`torchrl_oat.depth`); ``actor(k, greedy_after=m)``
-  draws the first ``m`` ids and takes the argmax after them (coarse-to-fine decoding);
+  draws the first ``m`` ids and takes the argmax after them (coarse-to-fine decoding); ``actor(k, compiled=True)``
+  runs each decision as one compiled program (:mod:`torchrl_oat.compiled`; the same ids);
 - ``env_transform(...)``: the transform to append to an env (ids → chunk → executed actions);
 - ``make_env(task, ...)``: a ready env for one task (observation history, the transform);
-- ``chunk(decision)``: the chunk a decision stands for (ids decoded, or the raw chunk);
+- ``chunk(decision, compiled=False)``: the chunk a decision stands for (ids decoded, or the raw chunk);
 - ``bc_loss()``, ``horizon``, ``action_dim``, ``obs_horizon``, ``suite``, ``tasks``, ``num_exec``;
 - ``save(path)`` / :func:`load_agent`: one file.
 
@@ -141,26 +142,32 @@ class TokenAgent(Agent):
     def check_prefix(self, prefix: int | None) -> None:
         self.tokenizer.check_prefix(prefix)
 
-    def actor(self, prefix: int | None = None, depth=None, greedy_after: int | None = None) -> TensorDictModuleBase:
+    def actor(self, prefix: int | None = None, depth=None, greedy_after: int | None = None,
+              compiled: bool = False) -> TensorDictModuleBase:
         """The policy deciding with ``prefix`` ids (default all ``K``), or under the adaptive-depth rule
         ``depth`` (a :class:`~torchrl_oat.depth.DepthRule`: ragged ids ``[*B, K]``, the length used at
         ``("vla_action", "depth")``). ``greedy_after = m``: the ids after the first ``m`` are the argmax
-        (:meth:`~torchrl_oat.policy.TokenPolicy.sample`; TorchRL's ``DETERMINISTIC`` takes every id by argmax)."""
+        (:meth:`~torchrl_oat.policy.TokenPolicy.sample`; TorchRL's ``DETERMINISTIC`` takes every id by argmax).
+        ``compiled``: each decision runs as one compiled program (fixed prefixes of fixed-length ids; the same ids
+        as eager for the same generator state; the first decision of each batch size compiles)."""
         self.check_prefix(prefix)
         if depth is None:
-            return self.policy.with_prefix(prefix, greedy_after)
+            return self.policy.with_prefix(prefix, greedy_after, compiled)
         from torchrl_oat.depth import AdaptiveActor
 
         if prefix is not None:
             raise ValueError(f"give a prefix or a depth rule, not both (prefix={prefix}, depth={depth})")
         if greedy_after is not None:
             raise ValueError("greedy_after applies to a fixed prefix, not to a depth rule")
+        if compiled:
+            raise ValueError("the compiled decision takes a fixed prefix, not a depth rule")
         return AdaptiveActor(self.policy, depth, tokenizer=self.tokenizer, num_exec=self.num_exec)
 
-    def chunk(self, decision: TensorDictBase) -> torch.Tensor:
-        """The chunk ``[*B, H, D]`` (raw units) of a decision the actor wrote: its ids decoded."""
+    def chunk(self, decision: TensorDictBase, compiled: bool = False) -> torch.Tensor:
+        """The chunk ``[*B, H, D]`` (raw units) of a decision the actor wrote: its ids decoded (``compiled``: by
+        the tokenizer's compiled decoding)."""
         ids = decision.get(keys.ACTION_TOKENS_KEY)
-        return self.tokenizer.decode(ids.to(module_device(self.tokenizer)))
+        return self.tokenizer.decode(ids.to(module_device(self.tokenizer)), compiled)
 
     def env_transform(self, *, prefix: int | None = None, num_exec: int | None = None,
                       reward: str = "sum") -> Transform:
@@ -189,16 +196,19 @@ class ChunkAgent(Agent):
         if prefix is not None:
             raise ValueError(f"a ChunkAgent writes whole chunks: prefix must be None, got {prefix}")
 
-    def actor(self, prefix: int | None = None, depth=None, greedy_after: int | None = None) -> TensorDictModuleBase:
+    def actor(self, prefix: int | None = None, depth=None, greedy_after: int | None = None,
+              compiled: bool = False) -> TensorDictModuleBase:
         self.check_prefix(prefix)
         if depth is not None:
             raise ValueError("a ChunkAgent writes whole chunks: it has no adaptive depth")
         if greedy_after is not None:
             raise ValueError("a ChunkAgent writes whole chunks: it has no ids to take greedily (greedy_after)")
+        if compiled:
+            raise ValueError("a ChunkAgent decides in one forward pass: it has no compiled decision loop")
         return self.policy
 
-    def chunk(self, decision: TensorDictBase) -> torch.Tensor:
-        """The chunk ``[*B, H, D]`` (raw units) the policy wrote."""
+    def chunk(self, decision: TensorDictBase, compiled: bool = False) -> torch.Tensor:
+        """The chunk ``[*B, H, D]`` (raw units) the policy wrote (``compiled``: nothing to decode, no effect)."""
         return decision.get(keys.ACTION_CHUNK_KEY)
 
     def env_transform(self, *, prefix: int | None = None, num_exec: int | None = None,

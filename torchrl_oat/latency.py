@@ -21,12 +21,12 @@ from torchrl_oat.keys import ACTION_TOKENS_KEY, PAD
 
 
 def decision_times(agent, observation: TensorDict, *, prefix: int | None = None, depth=None, repeats: int = 50,
-                   warmup: int = 5) -> tuple[list[float], list[int]]:
+                   warmup: int = 5, compiled: bool = False) -> tuple[list[float], list[int]]:
     """Wall times (ms) of ``repeats`` decisions at the batch of ``observation`` (after ``warmup`` untimed ones),
     and the ids the first row of each wrote (``k`` for a fixed prefix; the rule's or the stop head's choice
     where a decision may stop early; 0 for an agent that writes raw chunks). See :func:`decision_latency`."""
     times, used = [], []
-    actor = agent.actor(prefix, depth)
+    actor = agent.actor(prefix, depth, compiled=compiled) if compiled else agent.actor(prefix, depth)
     device = module_device(agent.policy)
     observation = observation.to(device)
     with set_exploration_type(ExplorationType.RANDOM), torch.inference_mode():
@@ -34,7 +34,7 @@ def decision_times(agent, observation: TensorDict, *, prefix: int | None = None,
             td = observation.clone()
             tick = time.perf_counter()
             td = actor(td)
-            agent.chunk(td)
+            agent.chunk(td, compiled)
             synchronize(device)
             if i >= warmup:
                 times.append(1000.0 * (time.perf_counter() - tick))
@@ -49,11 +49,12 @@ def _ids_used(td: TensorDict) -> int:
 
 
 def decision_latency(agent, observation: TensorDict, *, prefix: int | None = None, depth=None, repeats: int = 50,
-                     warmup: int = 5) -> float:
+                     warmup: int = 5, compiled: bool = False) -> float:
     """Median wall time (ms) of one decision at the batch of ``observation``: the agent's actor writes its
     decision (``k`` ids, or a raw chunk) and :meth:`~torchrl_oat.agent.Agent.chunk` turns it into the chunk,
     on the policy's device (ids move to the tokenizer's). ``depth``: an adaptive-depth rule instead of ``k``
-    (its latency depends on the observation and on the ids it chooses: :func:`latency_by_depth`).
+    (its latency depends on the observation and on the ids it chooses: :func:`latency_by_depth`). ``compiled``:
+    the compiled decision and decoding (the first decision, a warm-up one, compiles).
 
     Examples:
         >>> import torch
@@ -68,7 +69,8 @@ def decision_latency(agent, observation: TensorDict, *, prefix: int | None = Non
         >>> decision_latency(agent, obs, repeats=3) > 0
         True
     """
-    times, _ = decision_times(agent, observation, prefix=prefix, depth=depth, repeats=repeats, warmup=warmup)
+    times, _ = decision_times(agent, observation, prefix=prefix, depth=depth, repeats=repeats, warmup=warmup,
+                              compiled=compiled)
     return float(torch.tensor(times).median())
 
 
@@ -77,17 +79,18 @@ def _round_robin(configs: dict, observation: TensorDict, rounds: int, repeats: i
     """Each configuration's :func:`decision_times`, ``rounds`` times, round-robin."""
     samples = {name: [] for name in configs}
     for _ in range(rounds):
-        for name, (agent, how) in configs.items():
+        for name, (agent, how, *compiled) in configs.items():
             rule = how if isinstance(how, DepthRule) else None
             samples[name].append(decision_times(agent, observation, prefix=None if rule else how, depth=rule,
-                                                repeats=repeats, warmup=warmup))
+                                                repeats=repeats, warmup=warmup, compiled=compiled == [True]))
     return samples
 
 
 def latency_by_prefix(configs: dict, observation: TensorDict, *, rounds: int = 5, repeats: int = 20,
                       warmup: int = 2) -> dict[str, float]:
     """Median decision latency (ms) at the batch of ``observation`` of several ``name: (agent, k_or_rule)``
-    configurations (a fixed prefix ``k``, or a :class:`~torchrl_oat.depth.DepthRule`), measured round-robin
+    configurations (a fixed prefix ``k``, or a :class:`~torchrl_oat.depth.DepthRule`; ``(agent, k, True)``: the
+    compiled decision, :func:`decision_times`), measured round-robin
     (``rounds`` times ``repeats`` decisions each) so that load drifts on a shared machine affect them alike;
     the median is taken over the rounds' medians."""
     samples = _round_robin(configs, observation, rounds, repeats, warmup)

@@ -22,9 +22,11 @@ with the ids. :meth:`TokenPolicy.with_stop_head` adds one to a trained policy.
 
 Under TorchRL's ``DETERMINISTIC`` / ``MODE`` exploration the policy takes the argmax; otherwise (``RANDOM``,
 or nothing set) it samples from ``softmax(logits / temperature)`` restricted to the ``top_k`` best ids, as
-the paper does (:class:`~torchrl_oat.top_k.TopKSampling`). :meth:`TokenPolicy.get_dist` gives the
-teacher-forced distribution over stored ids with the same temperature and top-k, so its log-prob of sampled
-ids equals the one recorded at sampling.
+the paper does (:class:`~torchrl_oat.top_k.TopKSampling`), each id by the inverse CDF of one uniform; a decision
+draws its ``[k, B]`` uniforms first, so ``sample(..., compiled=True)`` (the decision as one compiled program,
+:mod:`torchrl_oat.compiled`) writes the same ids as the eager loop for the same generator state.
+:meth:`TokenPolicy.get_dist` gives the teacher-forced distribution over stored ids with the same temperature and
+top-k, so its log-prob of sampled ids equals the one recorded at sampling.
 
 Examples:
     >>> import torch
@@ -47,7 +49,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
@@ -55,6 +56,7 @@ from torchrl.envs.utils import ExplorationType, exploration_type
 
 from torchrl_oat import keys
 from torchrl_oat.checkpoint import load_module, save_module
+from torchrl_oat.compiled import Compiled
 from torchrl_oat.config import make_config
 from torchrl_oat.keys import DEPTH_KEY, PAD
 from torchrl_oat.normalize import ActionNormalizer
@@ -63,7 +65,7 @@ from torchrl_oat.policy_config import TokenPolicyConfig
 from torchrl_oat.stop_head import StopHead
 from torchrl_oat.token_dist import TokenDist
 from torchrl_oat.top_k import TopKSampling
-from torchrl_oat.transformer import Block, additive, block_causal_mask, ff_width
+from torchrl_oat.transformer import Block, additive, block_causal_mask, ff_width, step_linear
 from torchrl_oat.wrapper import Wrapper
 
 TOKEN_LOG_PROB_KEY = ("vla_action", "token_log_prob")
@@ -160,10 +162,17 @@ class TokenPolicy(TensorDictModuleBase):
     def _memory(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """Cross-attention keys and values of every layer: 2 x ``[L, B, h, To, d/h]``."""
         obs, task = td.get(keys.OBS_HISTORY), td.get(keys.TASK)
+        self._check_obs(obs)
+        return self._memory_of(obs.reshape(-1, *obs.shape[-2:]), task.reshape(-1, task.shape[-1]))
+
+    def _check_obs(self, obs: torch.Tensor) -> None:
         if obs.shape[-2:] != (self.obs_horizon, self.config["obs_dim"]):
             raise ValueError(f"{keys.OBS_HISTORY} must be [*B, To={self.obs_horizon}, O={self.config['obs_dim']}], "
                              f"got {tuple(obs.shape)}")
-        memory = self.encoder(obs.reshape(-1, *obs.shape[-2:]), task.reshape(-1, task.shape[-1]))  # [B, To, d]
+
+    def _memory_of(self, obs: torch.Tensor, task: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`_memory` of ``obs [B, To, O]`` and ``task [B, T]``."""
+        memory = self.encoder(obs, task)  # [B, To, d]
         B, M, d = memory.shape
         h = self.blocks[0].heads
         kv = self.memory_kv(memory).view(B, M, 2, len(self.blocks), h, d // h)
@@ -172,7 +181,7 @@ class TokenPolicy(TensorDictModuleBase):
     def _head(self, x: torch.Tensor, head: torch.Tensor | None = None) -> torch.Tensor:
         """Final hidden states ``[B, T, d]`` → raw logits ``[B, T, V_out]`` (tied to the token embedding;
         ``head``: its first ``V_out`` rows, if sliced already)."""
-        return F.linear(self.norm(x), self.embed.weight[: self.num_outputs] if head is None else head)
+        return step_linear(self.norm(x), self.embed.weight[: self.num_outputs] if head is None else head)
 
     def _inputs(self, ids: torch.Tensor) -> torch.Tensor:
         """Stored ids ``[B, k]`` → decoder inputs ``[BOS x b, t1 .. t_{k-b}]`` ``[B, k]`` (PAD read as EOS)."""
@@ -215,8 +224,8 @@ class TokenPolicy(TensorDictModuleBase):
     # -- sampling ------------------------------------------------------------------------------------
     @torch.no_grad()
     def sample(self, td: TensorDictBase, num_tokens: int | None = None, *, greedy: bool | None = None,
-               use_cache: bool = True, stop: StopRule | None = None,
-               greedy_after: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+               use_cache: bool = True, stop: StopRule | None = None, greedy_after: int | None = None,
+               compiled: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """Sample ``k`` ids per observation: (ids ``[B, k]``, per-token log-probs ``[B, k]``), batch flattened.
 
         Args:
@@ -234,6 +243,9 @@ class TokenPolicy(TensorDictModuleBase):
             greedy_after: coarse-to-fine decoding: ids ``0 .. m-1`` are drawn, every later one is the argmax
                 (``m = greedy_after``; ``None``: all drawn). For an ordered tokenizer the first ids choose the
                 chunk's mode and the later ones only refine it, so their sampling noise is pure error.
+            compiled: run the decision as one compiled program (:meth:`compiled_decision`; fixed-length ids with
+                the cache, no ``stop`` and no stop head — else ``ValueError``). The same ids as eager for the same
+                generator state: every draw reads one uniform of a ``[k, B]`` tensor drawn first.
         """
         k = self.num_tokens if num_tokens is None else num_tokens
         if not 1 <= k <= self.num_tokens:
@@ -243,8 +255,32 @@ class TokenPolicy(TensorDictModuleBase):
         self._check_greedy_after(greedy_after)
         if stop is not None and self.stop_head is not None:
             raise ValueError("this policy has a learned stop head: it decides its own depth, not a depth rule")
-        mk, mv = self._memory(td)
+        obs, task = td.get(keys.OBS_HISTORY), td.get(keys.TASK)
+        self._check_obs(obs)
+        obs, task = obs.reshape(-1, *obs.shape[-2:]), task.reshape(-1, task.shape[-1])
+        # every draw's uniform at once, id by id ([k, B] filled in order, so a shorter prefix reads the same ones):
+        # the same generator state gives the same ids eagerly and compiled
+        uniforms = None if greedy else torch.rand(k, obs.shape[0], device=obs.device).T
+        if compiled:
+            self._check_compilable(use_cache, stop)
+            return self.compiled_decision(obs, task, uniforms, k, greedy_after)
+        return self._decide(obs, task, uniforms, k, greedy_after, use_cache, stop)
+
+    def _check_compilable(self, use_cache: bool, stop: StopRule | None) -> None:
+        why = ("use_cache=False" if not use_cache else "a depth rule" if stop is not None
+               else "a stop head" if self.stop_head is not None
+               else "variable-length ids (EOS)" if self.eos is not None else None)
+        if why:
+            raise ValueError(f"the compiled decision writes fixed-length ids with the KV cache; not with {why}")
+
+    def _decide(self, obs: torch.Tensor, task: torch.Tensor, uniforms: torch.Tensor | None, k: int,
+                greedy_after: int | None, use_cache: bool = True,
+                stop: StopRule | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`sample` on tensors: ``obs [B, To, O]``, ``task [B, T]``; ``uniforms [B, k]`` (``None``:
+        every id is the argmax). Only tensors and Python numbers, so that it compiles."""
+        mk, mv = self._memory_of(obs, task)
         B, d, h, b = mk.shape[1], self.pos.shape[-1], self.blocks[0].heads, self.block_size
+        greedy = uniforms is None
         device = mk.device
         ids = torch.full((B, k), PAD, dtype=torch.long, device=device)
         logps = torch.zeros(B, k, device=device)
@@ -281,7 +317,7 @@ class TokenPolicy(TensorDictModuleBase):
                 if ended.all():
                     break
             tail = greedy or (greedy_after is not None and i >= greedy_after)  # the whole block is argmax
-            tok, logp = self.sampling.pick(support, index, tail)  # [B, n]
+            tok, logp = self.sampling.pick(support, index, tail, None if tail else uniforms[:, i : i + n])  # [B, n]
             if not tail and greedy_after is not None and i + n > greedy_after:  # a block across the boundary
                 late = torch.arange(i, i + n, device=device) >= greedy_after  # [n]
                 best, best_logp = self.sampling.pick(support, index, True)
@@ -310,15 +346,19 @@ class TokenPolicy(TensorDictModuleBase):
             ids = ids.masked_fill(ids == self.eos, PAD)  # the tokenizer's own end marker
         return ids, logps
 
+    compiled_decision = Compiled(_decide, "the token policy's decision")
+    """:meth:`_decide` (with the cache, no stop rule) as one program compiled by Inductor at its first call for each
+    ``k``, batch size and decoding (:class:`~torchrl_oat.compiled.Compiled`; eager where compiling fails)."""
+
     def forward(self, tensordict: TensorDictBase, num_tokens: int | None = None,
-                greedy_after: int | None = None) -> TensorDictBase:
+                greedy_after: int | None = None, compiled: bool = False) -> TensorDictBase:
         """Write ids, per-token log-probs and their sum for the observations in ``tensordict``.
 
-        ``num_tokens``: the prefix ``k`` (default all ``K``); ``greedy_after``: see :meth:`sample`;
+        ``num_tokens``: the prefix ``k`` (default all ``K``); ``greedy_after``, ``compiled``: see :meth:`sample`;
         :meth:`with_prefix` gives a module that always uses them, for an env rollout or a collector.
         """
         batch = tensordict.batch_size
-        ids, logps = self.sample(tensordict, num_tokens, greedy_after=greedy_after)
+        ids, logps = self.sample(tensordict, num_tokens, greedy_after=greedy_after, compiled=compiled)
         tensordict.set(keys.ACTION_TOKENS_KEY, ids.reshape(*batch, -1))
         tensordict.set(TOKEN_LOG_PROB_KEY, logps.reshape(*batch, -1))
         tensordict.set(LOG_PROB_KEY, logps.sum(-1).reshape(batch))
@@ -338,13 +378,16 @@ class TokenPolicy(TensorDictModuleBase):
             raise RuntimeError(f"with_stop_head: unexpected state mismatch (missing {missing}, extra {unexpected})")
         return policy.to(self.pos.device).train(self.training)
 
-    def with_prefix(self, prefix: int | None, greedy_after: int | None = None) -> PrefixActor:
+    def with_prefix(self, prefix: int | None, greedy_after: int | None = None, compiled: bool = False) -> PrefixActor:
         """This policy deciding with ``prefix`` ids (``None``: all ``K``), the ids after the first
-        ``greedy_after`` taken by argmax (:meth:`sample`); the policy itself is not changed."""
+        ``greedy_after`` taken by argmax, as one compiled program if ``compiled`` (:meth:`sample`); the policy
+        itself is not changed."""
         if prefix is not None and not 1 <= prefix <= self.num_tokens:
             raise ValueError(f"num_tokens must be in [1, {self.num_tokens}], got {prefix}")
         self._check_greedy_after(greedy_after)
-        return PrefixActor(self, prefix, greedy_after)
+        if compiled:
+            self._check_compilable(True, None)
+        return PrefixActor(self, prefix, greedy_after, compiled)
 
     def _check_greedy_after(self, greedy_after: int | None) -> None:
         if greedy_after is not None and not 0 <= greedy_after <= self.num_tokens:
@@ -363,11 +406,14 @@ class TokenPolicy(TensorDictModuleBase):
 
 class PrefixActor(Wrapper):
     """A :class:`TokenPolicy` deciding with a fixed prefix ``k`` (and, with ``greedy_after``, argmax ids after
-    the first so many; shares the policy's weights, changes nothing; attributes fall through to the policy)."""
+    the first so many; with ``compiled``, as one compiled program; shares the policy's weights, changes nothing;
+    attributes fall through to the policy)."""
 
-    def __init__(self, policy: TokenPolicy, prefix: int | None, greedy_after: int | None = None):
+    def __init__(self, policy: TokenPolicy, prefix: int | None, greedy_after: int | None = None,
+                 compiled: bool = False):
         super().__init__(policy)
-        self.prefix, self.greedy_after = prefix, greedy_after
+        self.prefix, self.greedy_after, self.compiled = prefix, greedy_after, compiled
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self.module(tensordict, num_tokens=self.prefix, greedy_after=self.greedy_after)
+        return self.module(tensordict, num_tokens=self.prefix, greedy_after=self.greedy_after,
+                           compiled=self.compiled)

@@ -63,12 +63,24 @@ class TopKSampling:
         return values.log_softmax(-1), index
 
     @staticmethod
-    def pick(logp: torch.Tensor, index: torch.Tensor | None, greedy: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    def pick(logp: torch.Tensor, index: torch.Tensor | None, greedy: bool,
+             uniform: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Log-probabilities over the support ``[..., V']`` → (ids ``[...]``, their log-probabilities ``[...]``):
-        the argmax if ``greedy``, else one draw."""
+        the argmax if ``greedy``, else one draw by the inverse CDF of ``uniform [...]`` (one number in [0, 1) per
+        draw; default fresh ``torch.rand``). A decision draws its uniforms at once, so the same generator state
+        gives the same ids whether its steps run eagerly or compiled (:mod:`torchrl_oat.compiled`).
+
+        Examples:
+            >>> logp = torch.tensor([0.25, 0.5, 0.25]).log()
+            >>> TopKSampling.pick(logp, None, False, torch.tensor(0.3))[0].item()  # 0.25 <= 0.3 < 0.75
+            1
+        """
         if greedy:
             choice = logp.argmax(-1, keepdim=True)
         else:
-            choice = torch.multinomial(logp.exp().flatten(0, -2), 1).view(*logp.shape[:-1], 1)
+            if uniform is None:
+                uniform = torch.rand(logp.shape[:-1], device=logp.device)
+            cdf = logp.exp().cumsum(-1)  # [..., V']; its last entry may round below a uniform: clamp
+            choice = (cdf <= uniform[..., None]).sum(-1, keepdim=True).clamp_max(logp.shape[-1] - 1)
         ids = choice if index is None else index.gather(-1, choice)
         return ids.squeeze(-1), logp.gather(-1, choice).squeeze(-1)

@@ -196,23 +196,63 @@ class Block(nn.Module):
         B, n, d = x.shape
         h, e = self.heads, d // self.heads
         n1w, n1b, qkvw, qkvb, ow, ob, n2w, n2b, f1w, f1b, f2w, f2b, *cross = weights or self.step_weights()
-        qkv = F.linear(F.layer_norm(x, (d,), n1w, n1b), qkvw, qkvb)
+        qkv = step_linear(F.layer_norm(x, (d,), n1w, n1b), qkvw, qkvb)
         if n == 1:  # one position: [B, 3d] is [B, 3, h, 1, e] without a permute (batch-1 decisions are op-bound)
             q, k, v = qkv.view(B, 3, h, 1, e).unbind(1)
         else:
             q, k, v = qkv.view(B, n, 3, h, e).permute(2, 0, 3, 1, 4)  # 3 x [B, h, n, e]
         cache[0, :, :, pos : pos + n] = k
         cache[1, :, :, pos : pos + n] = v
-        y = F.scaled_dot_product_attention(q, cache[0, :, :, : pos + n], cache[1, :, :, : pos + n])  # [B, h, n, e]
-        x = x + F.linear(_merge_heads(y), ow, ob)
+        y = step_attention(q, cache[0, :, :, : pos + n], cache[1, :, :, : pos + n])  # [B, h, n, e]
+        x = x + step_linear(_merge_heads(y), ow, ob)
         if cross:
             nxw, nxb, cqw, cqb, cow, cob = cross
-            q = F.linear(F.layer_norm(x, (d,), nxw, nxb), cqw, cqb)
+            q = step_linear(F.layer_norm(x, (d,), nxw, nxb), cqw, cqb)
             q = q.view(B, h, 1, e) if n == 1 else q.view(B, n, h, e).transpose(1, 2)
             mk, mv = context_kv
-            x = x + F.linear(_merge_heads(F.scaled_dot_product_attention(q, mk, mv)), cow, cob)
-        y = F.linear(F.layer_norm(x, (d,), n2w, n2b), f1w, f1b)
-        return x + F.linear(F.gelu(y, approximate=self.gelu), f2w, f2b)
+            x = x + step_linear(_merge_heads(step_attention(q, mk, mv)), cow, cob)
+        y = step_linear(F.layer_norm(x, (d,), n2w, n2b), f1w, f1b)
+        return x + step_linear(F.gelu(y, approximate=self.gelu), f2w, f2b)
+
+
+GEMV_ROWS = 2
+"""In a compiled program, a linear layer over at most this many rows is a broadcast multiply and a sum rather than
+a matrix multiply (:func:`step_linear`). Measured on a 2-core CPU (the compiled 8-id decision of the default
+policy, paired rounds): over 1 or 2 rows the sum is faster (batch 2: 2.6 against 3.9 ms); over 4 rows (batch 1,
+blocks of 4) and 8 (batch 8) the matrix multiply is (1.0 against 1.4 ms; 6.9-7.3 against 9.4 ms)."""
+
+
+def step_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """``F.linear`` for the few rows of a cached step. Compiled, over at most :data:`GEMV_ROWS` rows it is
+    written as ``(x[..., None, :] * weight).sum(-1)``: Inductor turns that into one vectorised loop over the
+    weight, 2.3× faster than calling the BLAS matrix-vector product for each of a decision's 200 small layers
+    (measured on a 2-core CPU, one row); eagerly (and over more rows) it is ``F.linear``.
+
+    Examples:
+        >>> x, w, b = torch.randn(2, 1, 8), torch.randn(4, 8), torch.randn(4)
+        >>> torch.allclose(step_linear(x, w, b), x @ w.T + b)
+        True
+    """
+    if torch.compiler.is_compiling() and x.shape[:-1].numel() <= GEMV_ROWS:
+        y = (x[..., None, :] * weight.to(x.dtype)).sum(-1)
+        return y if bias is None else y + bias
+    return F.linear(x, weight, bias)
+
+
+def step_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Softmax attention of a cached step's few queries ``q [B, h, n, e]`` over keys and values ``[B, h, S, e]``
+    (no mask: a step attends to every cached position). Compiled, over at most :data:`GEMV_ROWS` query rows per
+    head it is written as products and sums that Inductor fuses into the surrounding loops; else SDPA.
+
+    Examples:
+        >>> q, k, v = torch.randn(1, 2, 1, 4), torch.randn(1, 2, 3, 4), torch.randn(1, 2, 3, 4)
+        >>> torch.allclose(step_attention(q, k, v), F.scaled_dot_product_attention(q, k, v), atol=1e-6)
+        True
+    """
+    if torch.compiler.is_compiling() and q.shape[:-1].numel() <= GEMV_ROWS * q.shape[1]:
+        scores = (q[..., None, :] * k[..., None, :, :]).sum(-1) / math.sqrt(q.shape[-1])  # [B, h, n, S]
+        return (scores.softmax(-1)[..., None] * v[..., None, :, :]).sum(-2)  # [B, h, n, e]
+    return F.scaled_dot_product_attention(q, k, v)
 
 
 def _merge_heads(y: torch.Tensor) -> torch.Tensor:
@@ -296,6 +336,7 @@ class ChunkDecoder(nn.Module):
         return self.head(self.norm(x))  # [B, H, D]
 
 
+    @torch.compiler.disable  # a compiled decoding calls it eagerly, keeping its cache (computing it there was slower)
     def _first_half(self, queries: torch.Tensor) -> torch.Tensor:
         """The first block's self-attention over the constant queries ``[n, H, d]``. Without gradients it is
         computed once and kept until a weight it reads changes (an optimiser step, a ``load_state_dict``): at
@@ -319,5 +360,5 @@ def ff_width(dim: int) -> int:
     return 4 * dim
 
 
-__all__ = ["SHORT_KEYS", "Attention", "Block", "ChunkDecoder", "RowDropout", "additive", "attend",
-           "block_causal_mask", "causal_mask", "ff_width", "sincos"]
+__all__ = ["GEMV_ROWS", "SHORT_KEYS", "Attention", "Block", "ChunkDecoder", "RowDropout", "additive", "attend",
+           "block_causal_mask", "causal_mask", "ff_width", "sincos", "step_attention", "step_linear"]

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from torchrl_oat.checkpoint import cpu_state, read_payload, write_atomic
+from torchrl_oat.compiled import Compiled
 from torchrl_oat.keys import PAD
 from torchrl_oat.normalize import ActionNormalizer
 
@@ -144,12 +145,14 @@ class ChunkTokenizer(nn.Module):
             ids = self._encode(x.reshape(-1, self.horizon, self.action_dim).float())
         return ids.reshape(*batch, ids.shape[-1])
 
-    def decode_normalized(self, ids: torch.Tensor) -> torch.Tensor:
-        """Ids ``[*B, k]`` → normalised chunk ``[*B, H, D]``, inside [-1, 1] (the demos' action range)."""
+    def decode_normalized(self, ids: torch.Tensor, compiled: bool = False) -> torch.Tensor:
+        """Ids ``[*B, k]`` → normalised chunk ``[*B, H, D]``, inside [-1, 1] (the demos' action range).
+        ``compiled``: decode with :attr:`compiled_decode` (the ids are checked eagerly first)."""
         self.check_ids(ids)
         batch = ids.shape[:-1]
+        flat = ids.reshape(-1, ids.shape[-1]).long()
         with torch.no_grad():
-            x = self._decode(ids.reshape(-1, ids.shape[-1]).long())
+            x = self.compiled_decode(flat) if compiled else self._decode(flat)
         return x.clamp(-1.0, 1.0).reshape(*batch, self.horizon, self.action_dim)
 
     def encode(self, chunk: torch.Tensor) -> torch.Tensor:
@@ -157,9 +160,10 @@ class ChunkTokenizer(nn.Module):
         self.check_chunk(chunk)
         return self.encode_normalized(self.normalizer.normalize(chunk))
 
-    def decode(self, ids: torch.Tensor) -> torch.Tensor:
-        """Ids ``[*B, k]`` → raw chunk ``[*B, H, D]``; total: every valid id sequence decodes."""
-        return self.normalizer.unnormalize(self.decode_normalized(ids))
+    def decode(self, ids: torch.Tensor, compiled: bool = False) -> torch.Tensor:
+        """Ids ``[*B, k]`` → raw chunk ``[*B, H, D]``; total: every valid id sequence decodes. ``compiled``: see
+        :meth:`decode_normalized`."""
+        return self.normalizer.unnormalize(self.decode_normalized(ids, compiled))
 
     def fit(self, x: torch.Tensor) -> ChunkTokenizer:
         """Fit the data-dependent, non-gradient parts on normalised chunks ``[N, H, D]`` (FAST's BPE)."""
@@ -170,6 +174,13 @@ class ChunkTokenizer(nn.Module):
 
     def _decode(self, ids: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
+
+    def _decode_checked(self, ids: torch.Tensor) -> torch.Tensor:
+        return self._decode(ids)  # the subclass's, looked up at the call (the compiled one below is shared)
+
+    compiled_decode = Compiled(_decode_checked, "the tokenizer's decoding")
+    """``_decode`` of checked ids ``[B, k]`` compiled by Inductor at its first call for each shape
+    (:class:`~torchrl_oat.compiled.Compiled`; eager where compiling fails)."""
 
     # -- persistence ---------------------------------------------------------------------------------
     def payload(self) -> dict[str, Any]:
