@@ -46,6 +46,7 @@ from torchrl_oat.depth import ConfidenceRule, DepthRule, RefinementRule
 from torchrl_oat.evaluation import EVAL_SEED, evaluate_agent
 from torchrl_oat.latency import latency_by_depth
 from torchrl_oat.stats import counts_from_eval, success_interval
+from torchrl_oat.top_k import SAMPLER
 
 
 @dataclass
@@ -108,9 +109,11 @@ def visited_observations(agent: TokenAgent, count: int, seed: int) -> TensorDict
 
 def sampled_as(result: dict, seed: int) -> bool:
     """Whether an evaluation sampled its ids as this benchmark's do: locally, from the generator an evaluation
-    with ``seed`` seeds (one written before evaluations seeded their sampling drew from whatever state the
-    process was in; one on workers drew from theirs: neither is comparable)."""
-    return result.get("sampling_seed") == EVAL_SEED + seed and result.get("collector") == "local"
+    with ``seed`` seeds, by the same sampler (one written before evaluations seeded their sampling drew from
+    whatever state the process was in; one on workers drew from theirs; one by another sampler read other draws
+    from the same seed: none is comparable)."""
+    return (result.get("sampling_seed") == EVAL_SEED + seed and result.get("collector") == "local"
+            and result.get("sampler") == SAMPLER)
 
 
 def run_evaluation(args: Args, path: str, k: int, seed: int) -> dict | None:

@@ -445,7 +445,7 @@ def test_benchmark_depth_reads_the_runs_own_fixed_prefix_evaluations(tmp_path):
     depth = recipe("benchmark_depth")
     run_dir = tmp_path / "run"
     (run_dir / "eval").mkdir(parents=True)
-    own = {"success": 0.25, "sampling_seed": depth.EVAL_SEED + 3, "collector": "local"}
+    own = {"success": 0.25, "sampling_seed": depth.EVAL_SEED + 3, "collector": "local", "sampler": depth.SAMPLER}
     config = {"eval_episodes": 50, "greedy": False, "max_steps": None, "quick": False}
     args = depth.Args(runs=[str(run_dir)])
     for differs, expected in (({}, own), ({"eval_episodes": 20}, None), ({"greedy": True}, None),
@@ -458,6 +458,8 @@ def test_benchmark_depth_reads_the_runs_own_fixed_prefix_evaluations(tmp_path):
     assert depth.run_evaluation(args, str(run_dir), 2, seed=3) is None, "sampled on workers"
     (run_dir / "eval" / "k2.json").write_text(json.dumps({"success": 0.25}))
     assert depth.run_evaluation(args, str(run_dir), 2, seed=3) is None, "written before sampling was seeded"
+    (run_dir / "eval" / "k2.json").write_text(json.dumps(own | {"sampler": "multinomial"}))
+    assert depth.run_evaluation(args, str(run_dir), 2, seed=3) is None, "drawn by another sampler"
     assert depth.run_evaluation(args, str(run_dir), 4, seed=3) is None, "k = 4 was not evaluated"
     assert depth.run_evaluation(args, str(run_dir / "agent.pt"), 2, seed=3) is None, "an agent file has none"
 

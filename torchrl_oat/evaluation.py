@@ -48,6 +48,7 @@ from torchrl_oat import keys
 from torchrl_oat.collectors import make_collector
 from torchrl_oat.device import OnDevice, module_device
 from torchrl_oat.envs import DEFAULT_MAX_STEPS, episode_seed, make_env, resolve_tasks
+from torchrl_oat.top_k import SAMPLER
 
 EVAL_SEED = 1_000_003
 """Offset of the evaluation seed streams (demos use the run seed itself)."""
@@ -155,8 +156,8 @@ def evaluate_agent(
     Returns:
         ``{"success": float, "success_by_task": {task: float}, "return_by_task": {task: mean episode return},
         "episodes": int, "env_steps": int,
-        "decisions": int, "decode_failures": int, "seconds": float, "sampling_seed": int, "collector": str,
-        "workers": int | None, "mean_tokens": float,
+        "decisions": int, "decode_failures": int, "seconds": float, "sampling_seed": int, "sampler": str,
+        "collector": str, "workers": int | None, "mean_tokens": float,
         "tokens_by_task": {task: {k: decisions}}, "tokens_by_decision": {task: [mean k of the i-th decision]}}``
         (token counts for a ``TokenAgent``: ``k``, or what the rule chose; ids sampled from ``sampling_seed``,
         in this process for ``local``, by ``workers`` processes each seeded from it otherwise: the draws differ
@@ -247,8 +248,8 @@ def _summary(wins: dict, used: dict, returns: dict, env_steps: int, decisions: i
     return {"success": sum(by_task.values()) / len(by_task), "success_by_task": by_task,
             "return_by_task": {task: sum(r) / len(r) for task, r in returns.items()},
             "episodes": sum(len(w) for w in wins.values()), "env_steps": env_steps, "decisions": decisions,
-            "decode_failures": failures, "seconds": seconds, "sampling_seed": sampling_seed, "collector": collector,
-            "workers": workers, **token_counts(used)}
+            "decode_failures": failures, "seconds": seconds, "sampling_seed": sampling_seed, "sampler": SAMPLER,
+            "collector": collector, "workers": workers, **token_counts(used)}
 
 
 def _evaluate_collected(agent, policy, task_list, factories, *, per_wave, episodes_per_task, seed, prefix,

@@ -24,6 +24,10 @@ from dataclasses import dataclass
 
 import torch
 
+SAMPLER = "inverse-cdf"
+"""How sampled ids are drawn from their uniforms (recorded with evaluations: draws for the same seed differ between
+samplers; earlier releases used ``torch.multinomial``)."""
+
 
 @dataclass(frozen=True)
 class TopKSampling:
