@@ -4,7 +4,8 @@ At batch 1 a decision (sample ``k`` ids with the KV cache, decode the chunk) is 
 CPU their dispatch costs more than their arithmetic. Compiled, the decision is one program: elementwise ops,
 layer norms and softmaxes fuse into a few C++ loops, and with Inductor's C++ wrapper the Python between the
 kernels goes too. The first call for each set of input shapes (and each value of the Python numbers it takes)
-compiles, which takes tens of seconds on a laptop CPU; later calls reuse it.
+compiles, which takes from seconds (a small model) to a minute or two (the default OAT8 policy on a 2-core CPU);
+later calls reuse it, and Inductor's on-disk cache makes a later process compile much faster.
 
 A compiled method gives the same results as the eager one up to floating-point rounding: it reads the same
 inputs, and random draws are made outside it (a token policy's decision draws its uniforms first). Where the

@@ -26,7 +26,7 @@ def decision_times(agent, observation: TensorDict, *, prefix: int | None = None,
     and the ids the first row of each wrote (``k`` for a fixed prefix; the rule's or the stop head's choice
     where a decision may stop early; 0 for an agent that writes raw chunks). See :func:`decision_latency`."""
     times, used = [], []
-    actor = agent.actor(prefix, depth, compiled=compiled) if compiled else agent.actor(prefix, depth)
+    actor = agent.actor(prefix, depth, compiled=compiled)
     device = module_device(agent.policy)
     observation = observation.to(device)
     with set_exploration_type(ExplorationType.RANDOM), torch.inference_mode():
