@@ -52,7 +52,7 @@ class Args:
     """BAR block sizes for OAT8 (and 4 for FASTER8, when it divides its K)."""
     compiled: tuple[int, ...] = (1, 4)
     """Block sizes at which OAT8 is also measured compiled (``agent.actor(compiled=True)``; each batch size and
-    block size compiles once, tens of seconds); ``()``: none."""
+    block size compiles once, up to two minutes on a 2-core CPU with an empty compiler cache); ``()``: none."""
     out: str = "runs/latency.json"
     """Where the JSON goes."""
 

@@ -161,14 +161,15 @@ class TokenPolicy(TensorDictModuleBase):
     # -- pieces --------------------------------------------------------------------------------------
     def _memory(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """Cross-attention keys and values of every layer: 2 x ``[L, B, h, To, d/h]``."""
-        obs, task = td.get(keys.OBS_HISTORY), td.get(keys.TASK)
-        self._check_obs(obs)
-        return self._memory_of(obs.reshape(-1, *obs.shape[-2:]), task.reshape(-1, task.shape[-1]))
+        return self._memory_of(*self._observations(td))
 
-    def _check_obs(self, obs: torch.Tensor) -> None:
+    def _observations(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """The checked observation history ``[B, To, O]`` and task ``[B, T]`` of ``td``, batch flattened."""
+        obs, task = td.get(keys.OBS_HISTORY), td.get(keys.TASK)
         if obs.shape[-2:] != (self.obs_horizon, self.config["obs_dim"]):
             raise ValueError(f"{keys.OBS_HISTORY} must be [*B, To={self.obs_horizon}, O={self.config['obs_dim']}], "
                              f"got {tuple(obs.shape)}")
+        return obs.reshape(-1, *obs.shape[-2:]), task.reshape(-1, task.shape[-1])
 
     def _memory_of(self, obs: torch.Tensor, task: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`_memory` of ``obs [B, To, O]`` and ``task [B, T]``."""
@@ -255,9 +256,7 @@ class TokenPolicy(TensorDictModuleBase):
         self._check_greedy_after(greedy_after)
         if stop is not None and self.stop_head is not None:
             raise ValueError("this policy has a learned stop head: it decides its own depth, not a depth rule")
-        obs, task = td.get(keys.OBS_HISTORY), td.get(keys.TASK)
-        self._check_obs(obs)
-        obs, task = obs.reshape(-1, *obs.shape[-2:]), task.reshape(-1, task.shape[-1])
+        obs, task = self._observations(td)
         # every draw's uniform at once, id by id ([k, B] filled in order, so a shorter prefix reads the same ones):
         # the same generator state gives the same ids eagerly and compiled
         uniforms = None if greedy else torch.rand(k, obs.shape[0], device=obs.device).T
