@@ -4,6 +4,7 @@ the configurations that cannot compile refused by name, and inverse-CDF draws th
 import pytest
 import torch
 from tensordict import TensorDict
+from torch._dynamo.utils import counters
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_oat import keys
@@ -30,6 +31,9 @@ def tiny_agent(block_size=1, **policy_fields):
     torch.manual_seed(0)
     tok = OATTokenizer(ActionNormalizer(-torch.ones(2), torch.ones(2)), horizon=8, num_tokens=4, width=16, heads=2,
                        encoder_depth=1, decoder_depth=1).eval()
+    with torch.no_grad():  # leave the zero-initialised decoder head: an untrained tokenizer would decode zeros
+        for p in tok.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
     policy = TokenPolicy(obs_dim=O, num_tasks=T, vocab_size=tok.vocab_size, num_tokens=4, width=16, depth=1,
                          heads=2, block_size=block_size, **policy_fields).eval()
     return TokenAgent(tok, policy, suite="metaworld", tasks=["coffee-pull", "box-close"], num_exec=4)
@@ -38,6 +42,7 @@ def tiny_agent(block_size=1, **policy_fields):
 def test_the_compiled_decision_gives_eager_ids_and_chunks():
     """Block-wise (b = 2) with coarse-to-fine decoding: drawn ids, argmax ids and a block across the boundary."""
     agent = tiny_agent(block_size=2)
+    breaks = sum(counters["graph_break"].values())
     with set_exploration_type(ExplorationType.RANDOM), torch.inference_mode():
         for seed in (1, 2):
             torch.manual_seed(seed)
@@ -50,6 +55,22 @@ def test_the_compiled_decision_gives_eager_ids_and_chunks():
     # it compiled rather than fell back (the failure is kept on the class's descriptor)
     failures = TokenPolicy.compiled_decision.failure, OATTokenizer.compiled_decode.failure
     assert failures == (None, None), f"compiling failed here (a C++ compiler is needed): {failures}"
+    # each is one program: no eager piece in between (the decoder's constant first half is handed in)
+    assert sum(counters["graph_break"].values()) == breaks, dict(counters["graph_break"])
+
+
+def test_the_compiled_decoding_sees_a_changed_weight():
+    """The decoder's constant first half is computed eagerly and handed in, so an update (an RL step) is seen."""
+    tok = tiny_agent().tokenizer
+    ids = torch.randint(0, tok.vocab_size, (3, 4), generator=torch.Generator().manual_seed(0))
+    with torch.inference_mode():
+        before = tok.decode(ids, compiled=True)
+    with torch.no_grad():
+        tok.decoder.blocks[0].attn.qkv.weight.mul_(1.5)  # in place, as an optimiser step
+    with torch.inference_mode():
+        after = tok.decode(ids, compiled=True)
+        torch.testing.assert_close(after, tok.decode(ids), atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(after, before, atol=1e-4)
 
 
 def test_a_failing_compiler_falls_back_to_eager_with_a_warning():

@@ -310,47 +310,51 @@ class ChunkDecoder(nn.Module):
         nn.init.zeros_(self.head.bias)
 
     def forward(self, slots: torch.Tensor, context_mask: torch.Tensor | None = None,
-                query_set: torch.Tensor | None = None) -> torch.Tensor:
+                query_set: torch.Tensor | None = None, first: torch.Tensor | None = None) -> torch.Tensor:
         """``context_mask``: additive, broadcast to ``[B, heads, H, K]`` (e.g. ``[B, 1, 1, K]``: hidden slots);
-        ``query_set``: long ``[B]`` in ``[0, query_sets)``, required when the decoder has query sets."""
+        ``query_set``: long ``[B]`` in ``[0, query_sets)``, required when the decoder has query sets;
+        ``first``: :meth:`first_half`, if computed already (a compiled decoding is handed it, so that the
+        program has no eager part)."""
         B = slots.shape[0]
-        first, *rest = self.blocks
-        queries = self.queries[None]  # [1, H, d]
-        if self.query_offsets is not None:
-            if query_set is None:
-                raise ValueError("this decoder has query sets: pass query_set [B]")
-            queries = queries + self.query_offsets  # [n, H, d]
-        else:
+        if self.query_offsets is None:
             query_set = None
-        if first.drop.p and self.training:  # dropout differs per sample: no shared first half
+        elif query_set is None:
+            raise ValueError("this decoder has query sets: pass query_set [B]")
+        block, *rest = self.blocks
+        if block.drop.p and self.training:  # dropout differs per sample: no shared first half
+            queries = self._queries()
             x = queries.expand(B, -1, -1) if query_set is None else queries.index_select(0, query_set)
-            x = first.self_attend(x, self.mask)  # [B, H, d]
+            x = block.self_attend(x, self.mask)  # [B, H, d]
         else:  # the queries are constants, so the first self-attention is shared by the samples of one set
-            x = self._first_half(queries)  # [1 or n, H, d]
+            x = self.first_half() if first is None else first  # [1 or n, H, d]
             # index_select, not x[query_set]: advanced indexing's backward accumulates in a thread-dependent order on
             # the CPU, so seeded trainings differed run to run; index_select's (index_add) is ordered
             x = x.expand(B, -1, -1) if query_set is None else x.index_select(0, query_set)  # [B, H, d]
-        x = first.attend_context(x, context=slots, context_mask=context_mask)
+        x = block.attend_context(x, context=slots, context_mask=context_mask)
         for block in rest:
             x = block(x, mask=self.mask, context=slots, context_mask=context_mask)
         return self.head(self.norm(x))  # [B, H, D]
 
+    def _queries(self) -> torch.Tensor:
+        """The time queries ``[1, H, d]``, or with query sets one per set ``[n, H, d]``."""
+        queries = self.queries[None]
+        return queries if self.query_offsets is None else queries + self.query_offsets
 
-    @torch.compiler.disable  # a compiled decoding calls it eagerly, keeping its cache (computing it there was slower)
-    def _first_half(self, queries: torch.Tensor) -> torch.Tensor:
-        """The first block's self-attention over the constant queries ``[n, H, d]``. Without gradients it is
-        computed once and kept until a weight it reads changes (an optimiser step, a ``load_state_dict``): at
+    @torch.compiler.disable  # eager even inside a compiled program (which is better handed it: ``first``)
+    def first_half(self) -> torch.Tensor:
+        """The first block's self-attention over the constant queries, ``[1 or n, H, d]``. Without gradients it
+        is computed once and kept until a weight it reads changes (an optimiser step, a ``load_state_dict``): at
         batch 1 it is a quarter of a decode."""
-        first = self.blocks[0]
+        block, queries = self.blocks[0], self._queries()
         if torch.is_grad_enabled():
-            return first.self_attend(queries, self.mask)
-        reads = [*first.norm1.parameters(), *first.attn.parameters(), self.queries]
+            return block.self_attend(queries, self.mask)
+        reads = [*block.norm1.parameters(), *block.attn.parameters(), self.queries]
         if self.query_offsets is not None:
             reads.append(self.query_offsets)
         key = (queries.dtype, queries.device, *((t.data_ptr(), t._version) for t in reads))
         cached = getattr(self, "_first_cache", None)
         if cached is None or cached[0] != key:
-            cached = (key, first.self_attend(queries, self.mask))
+            cached = (key, block.self_attend(queries, self.mask))
             self._first_cache = cached
         return cached[1]
 

@@ -147,12 +147,13 @@ class ChunkTokenizer(nn.Module):
 
     def decode_normalized(self, ids: torch.Tensor, compiled: bool = False) -> torch.Tensor:
         """Ids ``[*B, k]`` → normalised chunk ``[*B, H, D]``, inside [-1, 1] (the demos' action range).
-        ``compiled``: decode with :attr:`compiled_decode` (the ids are checked eagerly first)."""
+        ``compiled``: decode with :attr:`compiled_decode` (the ids are checked, and :meth:`decode_constants`
+        computed, eagerly first)."""
         self.check_ids(ids)
         batch = ids.shape[:-1]
         flat = ids.reshape(-1, ids.shape[-1]).long()
         with torch.no_grad():
-            x = self.compiled_decode(flat) if compiled else self._decode(flat)
+            x = self.compiled_decode(flat, *self.decode_constants()) if compiled else self._decode(flat)
         return x.clamp(-1.0, 1.0).reshape(*batch, self.horizon, self.action_dim)
 
     def encode(self, chunk: torch.Tensor) -> torch.Tensor:
@@ -172,15 +173,22 @@ class ChunkTokenizer(nn.Module):
     def _encode(self, x: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
-    def _decode(self, ids: torch.Tensor) -> torch.Tensor:
+    def _decode(self, ids: torch.Tensor, *constants: torch.Tensor) -> torch.Tensor:
+        """Checked ids ``[B, k]`` → normalised chunk ``[B, H, D]``; ``constants``: :meth:`decode_constants`
+        (if not given, computed where needed)."""
         raise NotImplementedError
 
-    def _decode_checked(self, ids: torch.Tensor) -> torch.Tensor:
-        return self._decode(ids)  # the subclass's, looked up at the call (the compiled one below is shared)
+    def decode_constants(self) -> tuple[torch.Tensor, ...]:
+        """Tensors :meth:`_decode` computes from the weights alone (none here), computed eagerly (and kept, where
+        the tokenizer caches them) and handed to the compiled decoding as inputs."""
+        return ()
+
+    def _decode_checked(self, ids: torch.Tensor, *constants: torch.Tensor) -> torch.Tensor:
+        return self._decode(ids, *constants)  # the subclass's, looked up at the call (the compiled one is shared)
 
     compiled_decode = Compiled(_decode_checked, "the tokenizer's decoding")
-    """``_decode`` of checked ids ``[B, k]`` compiled by Inductor at its first call for each shape
-    (:class:`~torchrl_oat.compiled.Compiled`; eager where compiling fails)."""
+    """``_decode`` of checked ids ``[B, k]`` (and :meth:`decode_constants`) compiled by Inductor at its first call
+    for each shape (:class:`~torchrl_oat.compiled.Compiled`; eager where compiling fails)."""
 
     # -- persistence ---------------------------------------------------------------------------------
     def payload(self) -> dict[str, Any]:

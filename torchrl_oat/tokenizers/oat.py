@@ -248,19 +248,21 @@ class OATTokenizer(ChunkTokenizer):
         z = self.to_latent(self.enc_norm(h))  # [B, K, C]
         return self.fsq(z)
 
-    def reconstruct(self, codes: torch.Tensor, keep: torch.Tensor | None = None) -> torch.Tensor:
-        """Codes ``[B, K, C]`` → normalised chunk ``[B, H, D]``, keeping the first ``keep [B]`` slots."""
+    def reconstruct(self, codes: torch.Tensor, keep: torch.Tensor | None = None,
+                    first: torch.Tensor | None = None) -> torch.Tensor:
+        """Codes ``[B, K, C]`` → normalised chunk ``[B, H, D]``, keeping the first ``keep [B]`` slots
+        (``first``: the decoder's :meth:`~torchrl_oat.transformer.ChunkDecoder.first_half`, if computed)."""
         slots = self.latent_embed(codes) + self.slot_embed  # [B, K, d]
         if keep is None:
             full = torch.full(codes.shape[:1], self.K - 1, device=codes.device)
-            return self.decoder(slots, query_set=full)
+            return self.decoder(slots, query_set=full, first=first)
         masked = torch.arange(self.K, device=codes.device) >= keep[:, None]  # [B, K], a suffix
         if self.slot_masking == "attention":
             hidden = torch.zeros(masked.shape, device=codes.device).masked_fill(masked, float("-inf"))
             # [B, 1, 1, K]: broadcast over heads and queries
-            return self.decoder(slots, context_mask=hidden[:, None, None, :], query_set=keep - 1)
+            return self.decoder(slots, context_mask=hidden[:, None, None, :], query_set=keep - 1, first=first)
         slots = torch.where(masked[..., None], self.mask_token.to(slots.dtype), slots)
-        return self.decoder(slots, query_set=keep - 1)
+        return self.decoder(slots, query_set=keep - 1, first=first)
 
     def sample_prefix(self, batch: int, shorter: bool = False) -> torch.Tensor:
         """Nested dropout: a kept prefix length per sample ``[B]`` (``shorter``: only lengths below ``K``)."""
@@ -321,13 +323,16 @@ class OATTokenizer(ChunkTokenizer):
     def _encode(self, x: torch.Tensor) -> torch.Tensor:
         return self.latents(x)[1]
 
-    def _decode(self, ids: torch.Tensor) -> torch.Tensor:
+    def decode_constants(self) -> tuple[torch.Tensor, ...]:
+        return (self.decoder.first_half(),)
+
+    def _decode(self, ids: torch.Tensor, first: torch.Tensor | None = None) -> torch.Tensor:
         B, k = ids.shape
         full = torch.zeros(B, self.K, dtype=torch.long, device=ids.device)
         full[:, :k] = ids.clamp_min(0)  # the suffix (and a ragged row's PAD) is replaced by the mask token below
         codes = self.fsq.ids_to_codes(full)  # [B, K, C]
         keep = (ids != PAD).sum(1)  # [B]: each row's prefix (k when no row is ragged)
-        return self.reconstruct(codes, keep).float()
+        return self.reconstruct(codes, keep, first).float()
 
 
 class OATxTokenizer(OATTokenizer):

@@ -126,9 +126,10 @@ class QueSTTokenizer(ChunkTokenizer):
             h = block(h, mask=self.mask)
         return self.fsq(self.project_in(self.enc_norm(h)))
 
-    def reconstruct(self, codes: torch.Tensor) -> torch.Tensor:
-        """Codes ``[B, K, C]`` → normalised chunk ``[B, H, D]``."""
-        return self.decoder(self.project_out(codes))
+    def reconstruct(self, codes: torch.Tensor, first: torch.Tensor | None = None) -> torch.Tensor:
+        """Codes ``[B, K, C]`` → normalised chunk ``[B, H, D]`` (``first``: the decoder's
+        :meth:`~torchrl_oat.transformer.ChunkDecoder.first_half`, if computed)."""
+        return self.decoder(self.project_out(codes), first=first)
 
     def loss(self, x: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """L1 reconstruction loss on a normalised batch ``[B, H, D]``."""
@@ -139,5 +140,8 @@ class QueSTTokenizer(ChunkTokenizer):
     def _encode(self, x: torch.Tensor) -> torch.Tensor:
         return self.latents(x)[1]
 
-    def _decode(self, ids: torch.Tensor) -> torch.Tensor:
-        return self.reconstruct(self.fsq.ids_to_codes(ids)).float()
+    def decode_constants(self) -> tuple[torch.Tensor, ...]:
+        return (self.decoder.first_half(),)
+
+    def _decode(self, ids: torch.Tensor, first: torch.Tensor | None = None) -> torch.Tensor:
+        return self.reconstruct(self.fsq.ids_to_codes(ids), first).float()
