@@ -348,10 +348,10 @@ class ChunkDecoder(nn.Module):
         block, queries = self.blocks[0], self._queries()
         if torch.is_grad_enabled():
             return block.self_attend(queries, self.mask)
-        reads = [*block.norm1.parameters(), *block.attn.parameters(), self.queries]
-        if self.query_offsets is not None:
-            reads.append(self.query_offsets)
-        key = (queries.dtype, queries.device, *((t.data_ptr(), t._version) for t in reads))
+        norm, attn = block.norm1, block.attn  # what self_attend reads (named: parameters() costs more at batch 1)
+        reads = (norm.weight, norm.bias, attn.qkv.weight, attn.qkv.bias, attn.out.weight, attn.out.bias, self.queries,
+                 self.query_offsets)
+        key = (queries.dtype, queries.device, *((t.data_ptr(), t._version) for t in reads if t is not None))
         cached = getattr(self, "_first_cache", None)
         if cached is None or cached[0] != key:
             cached = (key, block.self_attend(queries, self.mask))
