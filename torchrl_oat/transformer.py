@@ -345,16 +345,16 @@ class ChunkDecoder(nn.Module):
         """The first block's self-attention over the constant queries, ``[1 or n, H, d]``. Without gradients it
         is computed once and kept until a weight it reads changes (an optimiser step, a ``load_state_dict``): at
         batch 1 it is a quarter of a decode."""
-        block, queries = self.blocks[0], self._queries()
+        block = self.blocks[0]
         if torch.is_grad_enabled():
-            return block.self_attend(queries, self.mask)
+            return block.self_attend(self._queries(), self.mask)
         norm, attn = block.norm1, block.attn  # what self_attend reads (named: parameters() costs more at batch 1)
         reads = (norm.weight, norm.bias, attn.qkv.weight, attn.qkv.bias, attn.out.weight, attn.out.bias, self.queries,
                  self.query_offsets)
-        key = (queries.dtype, queries.device, *((t.data_ptr(), t._version) for t in reads if t is not None))
+        key = (self.queries.dtype, self.queries.device, *((t.data_ptr(), t._version) for t in reads if t is not None))
         cached = getattr(self, "_first_cache", None)
-        if cached is None or cached[0] != key:
-            cached = (key, block.self_attend(queries, self.mask))
+        if cached is None or cached[0] != key:  # only then are the queries built
+            cached = (key, block.self_attend(self._queries(), self.mask))
             self._first_cache = cached
         return cached[1]
 
