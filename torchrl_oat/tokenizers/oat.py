@@ -51,12 +51,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from torchrl_oat.chunk_decoder import ChunkDecoder
 from torchrl_oat.config import make_config
 from torchrl_oat.keys import PAD
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import ChunkTokenizer
 from torchrl_oat.tokenizers.fsq import FSQ
-from torchrl_oat.transformer import Block, ChunkDecoder, additive, ff_width, sincos
+from torchrl_oat.transformer import Block, additive, ff_width, sincos
 
 NESTED_MODES = ("pow2", "uniform")
 NESTED_LOSSES = ("one", "full+one", "all")
@@ -251,7 +252,7 @@ class OATTokenizer(ChunkTokenizer):
     def reconstruct(self, codes: torch.Tensor, keep: torch.Tensor | None = None,
                     first: torch.Tensor | None = None) -> torch.Tensor:
         """Codes ``[B, K, C]`` → normalised chunk ``[B, H, D]``, keeping the first ``keep [B]`` slots
-        (``first``: the decoder's :meth:`~torchrl_oat.transformer.ChunkDecoder.first_half`, if computed)."""
+        (``first``: the decoder's :meth:`~torchrl_oat.chunk_decoder.ChunkDecoder.first_half`, if computed)."""
         slots = self.latent_embed(codes) + self.slot_embed  # [B, K, d]
         if keep is None:
             full = torch.full(codes.shape[:1], self.K - 1, device=codes.device)

@@ -3,7 +3,7 @@
 Encoder: linear embedding of each action step, causal 1-D convolutions (kernels ``[5, 3, 3]``, strides
 ``[2, 2, 1]``: 32 steps → 8 tokens; GroupNorm(8) + Mish after each), sin/cos positions, causal transformer
 layers, projection to the FSQ latent. Decoder: the codes projected back to width ``d`` and the shared
-:class:`~torchrl_oat.transformer.ChunkDecoder` (``H`` causal time queries cross-attending to them).
+:class:`~torchrl_oat.chunk_decoder.ChunkDecoder` (``H`` causal time queries cross-attending to them).
 L1 loss. Not prefix-decodable: a decode needs all ``K`` ids.
 
 Examples:
@@ -22,11 +22,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from torchrl_oat.chunk_decoder import ChunkDecoder
 from torchrl_oat.config import make_config
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import ChunkTokenizer
 from torchrl_oat.tokenizers.fsq import FSQ
-from torchrl_oat.transformer import Block, ChunkDecoder, additive, causal_mask, ff_width, sincos
+from torchrl_oat.transformer import Block, additive, causal_mask, ff_width, sincos
 
 
 class CausalConv(nn.Module):
@@ -128,7 +129,7 @@ class QueSTTokenizer(ChunkTokenizer):
 
     def reconstruct(self, codes: torch.Tensor, first: torch.Tensor | None = None) -> torch.Tensor:
         """Codes ``[B, K, C]`` → normalised chunk ``[B, H, D]`` (``first``: the decoder's
-        :meth:`~torchrl_oat.transformer.ChunkDecoder.first_half`, if computed)."""
+        :meth:`~torchrl_oat.chunk_decoder.ChunkDecoder.first_half`, if computed)."""
         return self.decoder(self.project_out(codes), first=first)
 
     def loss(self, x: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
