@@ -91,6 +91,22 @@ def test_a_failing_compiler_falls_back_to_eager_with_a_warning():
     assert fn(None, torch.ones(1)).item() == 2.0 and len(calls) == 2  # eager from then on, no second warning
 
 
+def test_a_compiled_method_keeps_a_program_per_shape_past_dynamos_default_limit(monkeypatch):
+    compile_ = torch.compile  # dynamo's eager backend: the same caching, no C++ to build
+    monkeypatch.setattr(torch, "compile", lambda fn, **kw: compile_(fn, **{**kw, "backend": "eager", "options": None}))
+
+    class Scale(torch.nn.Module):
+        def scale(self, x):
+            return 3 * x
+
+        fast = Compiled(scale, "scaling")
+
+    graphs = counters["stats"]["unique_graphs"]
+    for n in range(1, 13):  # 12 shapes: past dynamo's default of 8, which would run the last four eagerly
+        assert Scale().fast(torch.ones(n)).sum().item() == 3 * n
+    assert counters["stats"]["unique_graphs"] - graphs == 12
+
+
 def test_bad_input_to_a_compiled_decision_raises_the_eager_error():
     policy = tiny_agent().policy
     bad = TensorDict({keys.OBS_HISTORY: torch.randn(1, 3, O), keys.TASK: torch.eye(T)[:1]}, [1])

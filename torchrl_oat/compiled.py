@@ -5,7 +5,10 @@ CPU their dispatch costs more than their arithmetic. Compiled, the decision is o
 layer norms and softmaxes fuse into a few C++ loops, and with Inductor's C++ wrapper the Python between the
 kernels goes too. The first call for each set of input shapes (and each value of the Python numbers it takes)
 compiles, which takes from seconds (a small model) to a minute or two (the default OAT8 policy on a 2-core CPU);
-later calls reuse it, and Inductor's on-disk cache makes a later process compile much faster.
+later calls reuse it, and Inductor's on-disk cache makes a later process compile much faster. Each method
+keeps up to :data:`RECOMPILE_LIMIT` programs (dynamo's own default, 8, shared by every instance of a class, is
+reached by one agent evaluated at four prefix lengths and two batch sizes; past the limit dynamo logs a warning
+and runs the new shapes eagerly).
 
 A compiled method gives the same results as the eager one up to floating-point rounding: it reads the same
 inputs, and random draws are made outside it (a token policy's decision draws its uniforms first). Where the
@@ -45,6 +48,10 @@ OPTIONS = {"cpp_wrapper": True}
 default policy's compiled 8-id decision at batch 1, 2.24 ms with it against 2.60 ms with the default Python
 wrapper, median of 20 paired rounds)."""
 
+RECOMPILE_LIMIT = 64
+"""Programs one compiled method keeps (``torch.compile(recompile_limit=...)``): one per input shape, Python number
+and instance, e.g. a few agents × prefix lengths × batch sizes × decoding rules in one process."""
+
 
 class Compiled:
     """``fn(owner, *args)`` compiled with ``torch.compile(dynamic=False)`` (one program per input shape), falling
@@ -63,7 +70,7 @@ class Compiled:
 
     def __call__(self, owner: Any, *args: Any) -> Any:
         if self.compiled is None and self.enabled:
-            self.compiled = torch.compile(self.fn, dynamic=False, options=OPTIONS)
+            self.compiled = torch.compile(self.fn, dynamic=False, options=OPTIONS, recompile_limit=RECOMPILE_LIMIT)
         if self.compiled is not None and self.failure is None:
             try:
                 return self.compiled(owner, *args)
@@ -74,4 +81,4 @@ class Compiled:
         return self.fn(owner, *args)
 
 
-__all__ = ["OPTIONS", "Compiled"]
+__all__ = ["OPTIONS", "RECOMPILE_LIMIT", "Compiled"]
