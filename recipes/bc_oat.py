@@ -42,7 +42,7 @@ from torchrl_oat.policy_config import TokenPolicyConfig
 from torchrl_oat.tokenizer_training import quick_fields, train_config, train_tokenizer
 from torchrl_oat.tokenizers import REGISTRY, load_tokenizer
 from torchrl_oat.tokenizers.factory import KINDS
-from torchrl_oat.tokenizers.oat import OAT_REFERENCE
+from torchrl_oat.tokenizers.oat_config import OAT_REFERENCE
 from torchrl_oat.training import TrainConfig, checkpoint_seconds
 from torchrl_oat.windows import DemoWindows
 

@@ -34,7 +34,7 @@ from torchrl_oat.device import use_bf16
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizer_training import BATCH_SIZE, suite_fields, train_config, train_tokenizer
 from torchrl_oat.tokenizers.factory import build_tokenizer
-from torchrl_oat.tokenizers.oat import OAT_REFERENCE
+from torchrl_oat.tokenizers.oat_config import OAT_REFERENCE
 from torchrl_oat.training import TrainConfig
 from torchrl_oat.windows import DemoWindows
 

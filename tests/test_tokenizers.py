@@ -18,7 +18,8 @@ from torchrl_oat.tokenizers import (
     load_tokenizer,
 )
 from torchrl_oat.tokenizers.fsq import FSQ
-from torchrl_oat.tokenizers.oat import prefix_lengths, prefix_probabilities, register_mask
+from torchrl_oat.tokenizers.oat import register_mask
+from torchrl_oat.tokenizers.oat_config import prefix_lengths, prefix_probabilities, step_weights
 
 KINDS = ["oat", "oatx", "quest", "faster", "bin", "fast"]
 
@@ -491,7 +492,7 @@ def test_configs_are_dataclasses_whose_defaults_are_the_cpu_defaults(tmp_path):
 
     from torchrl_oat.policy import TokenPolicy
     from torchrl_oat.policy_config import TokenPolicyConfig
-    from torchrl_oat.tokenizers.oat import OAT_REFERENCE, OATConfig
+    from torchrl_oat.tokenizers.oat_config import OAT_REFERENCE, OATConfig
 
     norm = ActionNormalizer(-torch.ones(4), torch.ones(4))
     tok = OATTokenizer(norm, 32, OATConfig(width=64), heads=2)
@@ -557,6 +558,38 @@ def test_nested_balance_exponent_sharpens_the_weights():
     assert torch.allclose(one, torch.tensor([0.625, 0.625, 2.5, 2.5])) and torch.allclose(two, one**2)
     with pytest.raises(ValueError, match="nested_balance"):
         make("oat", nested_balance=-1.0)
+
+
+@pytest.mark.parametrize("kind", ["oat", "oatx"])
+def test_step_weights_weigh_the_executed_part_of_the_loss(kind, monkeypatch):
+    x = smooth_chunks(6, 32, 4)
+    torch.manual_seed(0)
+    plain = make(kind, nested_balance=0.0).train()  # the plain mean over samples
+    weighted = make(kind, nested_balance=0.0, loss_steps=16, tail_weight=0.25).train()
+    weighted.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        weighted.decoder.head.weight.normal_(std=0.1)  # the zero-initialised head would decode a constant
+    plain.load_state_dict(weighted.state_dict())
+    keep = torch.tensor([1, 2, 4, 8, 8, 8])
+    for tok in (plain, weighted):
+        monkeypatch.setattr(tok, "training_prefixes", lambda b: keep[None] if kind == "oat" else None)
+    err = (weighted.reconstruct(weighted.latents(x)[0], keep if kind == "oat" else None) - x).square()
+    w = torch.cat([torch.full((16,), 1.6), torch.full((16,), 0.4)])  # 1 : 0.25, mean 1
+    assert torch.allclose(weighted.step_weights, w)
+    assert weighted.loss(x)[0].item() == pytest.approx((err * w[:, None]).mean().item(), rel=1e-5)
+    assert plain.loss(x)[0].item() == pytest.approx(err.mean().item(), rel=1e-5)
+    assert plain.step_weights is None
+
+
+def test_step_weights_and_their_bad_values():
+    assert torch.allclose(step_weights(4, 1, 0.0), torch.tensor([4.0, 0.0, 0.0, 0.0]))
+    assert step_weights(4, None, 0.0) is None and step_weights(4, 4, 0.0) is None and step_weights(4, 2, 1.0) is None
+    with pytest.raises(ValueError, match="loss_steps .5. is longer than the chunk .4 steps"):
+        make("oat", horizon=4, loss_steps=5, tail_weight=0.5)
+    with pytest.raises(ValueError, match="loss_steps must be >= 1"):
+        make("oat", loss_steps=0)
+    with pytest.raises(ValueError, match="tail_weight must be >= 0"):
+        make("oat", loss_steps=16, tail_weight=-0.1)
 
 
 def test_decoder_keeps_its_constant_first_half_until_a_weight_changes():
