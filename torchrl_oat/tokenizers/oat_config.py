@@ -68,9 +68,9 @@ def step_weights(horizon: int, loss_steps: int | None, tail_weight: float) -> to
         >>> step_weights(4, None, 0.5) is None and step_weights(4, 4, 0.5) is None
         True
     """
-    if loss_steps is None or loss_steps >= horizon or tail_weight == 1.0:
-        if loss_steps is not None and loss_steps > horizon:
-            raise ValueError(f"loss_steps ({loss_steps}) is longer than the chunk ({horizon} steps)")
+    if loss_steps is not None and loss_steps > horizon:
+        raise ValueError(f"loss_steps ({loss_steps}) is longer than the chunk ({horizon} steps)")
+    if loss_steps is None or loss_steps == horizon or tail_weight == 1.0:
         return None
     weights = torch.full((horizon,), tail_weight)
     weights[:loss_steps] = 1.0
