@@ -213,11 +213,14 @@ def main(args: Args) -> dict:
                 report.write_json(seconds_path, seconds)
         val_x = tok.normalizer.normalize(windows.val[keys.ACTION_CHUNK_KEY].to(module_device(tok)))
         mse = metrics.mse_by_prefix(tok, val_x)
+        executed = metrics.mse_by_prefix(tok, val_x, steps=args.num_exec)
         tok_summary = {"kind": tok.kind, "num_tokens": tok.num_tokens, "vocab_size": tok.vocab_size,
                        "tokens_per_chunk": metrics.token_stats(tok, val_x)["tokens_per_chunk"],
-                       "val_mse_by_prefix": mse}
+                       "val_mse_by_prefix": mse, "val_executed_mse_by_prefix": executed}
         print(f"tokenizer {tok.kind}: K={tok.num_tokens}, V={tok.vocab_size}; validation MSE by prefix: "
               + ", ".join(f"k={k}: {v:.4f}" for k, v in mse.items()))
+        print(f"  on the {args.num_exec} executed actions: "
+              + ", ".join(f"k={k}: {v:.4f}" for k, v in executed.items()))
         if args.greedy_after is not None and args.greedy_after > tok.num_tokens:
             raise SystemExit(f"--greedy-after {args.greedy_after} exceeds the tokenizer's {tok.num_tokens} ids")
 

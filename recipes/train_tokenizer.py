@@ -46,6 +46,8 @@ class Args:
     """Training steps (default: the kind's CPU-sized default)."""
     horizon: int = 32
     """Chunk length H."""
+    num_exec: int = 16
+    """Actions a policy executes per chunk: the validation MSE is also reported over these first ones."""
     seed: int = 0
     """Seeds the split, the initialisation and the batches."""
     balance_tasks: bool | None = None
@@ -91,11 +93,14 @@ def main(args: Args) -> None:
               + (f" ({distributed.world_size()} ranks)" if distributed.active() else ""))
         val = tok.normalizer.normalize(windows.val[keys.ACTION_CHUNK_KEY].to(module_device(tok)))
         mse = metrics.mse_by_prefix(tok, val)
+        executed = metrics.mse_by_prefix(tok, val, steps=args.num_exec)
         print("validation MSE by prefix: " + ", ".join(f"k={k}: {v:.4f}" for k, v in mse.items()))
+        print(f"  on the first {args.num_exec} actions: " + ", ".join(f"k={k}: {v:.4f}" for k, v in executed.items()))
         report.write_json(out.with_suffix(".json"), {
             "kind": tok.kind, "num_tokens": tok.num_tokens, "vocab_size": tok.vocab_size, "seed": args.seed,
             "demos": args.demos, "fields": model, "overrides": overrides, "train_seconds": seconds,
-            "val_windows": int(val.shape[0]), "val_mse_by_prefix": mse, "machine": report.machine()})
+            "val_windows": int(val.shape[0]), "val_mse_by_prefix": mse,
+            "num_exec": args.num_exec, "val_executed_mse_by_prefix": executed, "machine": report.machine()})
     distributed.shutdown()
 
 

@@ -80,7 +80,9 @@ def tokenizer_files(mw_demos_dir, tmp_path_factory):
         flags = ("--tokenizer", kind, "--demos", str(mw_demos_dir), "--out", str(path), "--quick")
         printed = run("recipes/train_tokenizer.py", *flags) if kind == "oat" else here("train_tokenizer", *flags)
         assert f"{kind}: K=" in printed and "validation MSE by prefix: k=" in printed and path.exists()
+        assert "on the first 16 actions: k=" in printed
         summary = json.loads(path.with_suffix(".json").read_text())  # what was printed, kept beside the file
+        assert summary["val_executed_mse_by_prefix"].keys() == summary["val_mse_by_prefix"].keys()
         assert summary["kind"] == kind and summary["val_windows"] > 0 and summary["train_seconds"] >= 0
         assert all(v >= 0 for v in summary["val_mse_by_prefix"].values())
         if kind == "oat":
@@ -144,6 +146,8 @@ def test_bc_oat_quick(bc_quick_run):
     assert results["tokens_per_chunk"] == 8 and results["wall_s"] > 0 and results["eval_env_steps"] > 0
     assert results["config"]["tokenizer"] == "oat" and "torch" in results["versions"]
     assert set(results["tokenizer"]["val_mse_by_prefix"]) == {"1", "2", "4", "8"}
+    assert set(results["tokenizer"]["val_executed_mse_by_prefix"]) == {"1", "2", "4", "8"}
+    assert "on the 16 executed actions: k=1:" in stdout
     for k, err in results["open_loop_by_prefix"].items():  # the validation windows, without the simulator
         assert len(err["id_agreement"]) == int(k) and err["executed_mse"] > 0 and err["code_executed_mse"] > 0
     assert set(results["open_loop_by_prefix"]) == {"1", "2", "4", "8"}

@@ -592,6 +592,25 @@ def test_step_weights_and_their_bad_values():
         make("oat", loss_steps=16, tail_weight=-0.1)
 
 
+def test_mse_by_prefix_scores_the_executed_part_on_request():
+    from torchrl_oat.metrics import mse_by_prefix
+
+    tok, x = make("oat").eval(), smooth_chunks(5, 32, 4)
+    with torch.no_grad():
+        tok.decoder.head.weight.normal_(std=0.1)
+        ids = tok.encode_normalized(x)
+        err = [(tok.decode_normalized(ids[:, :k]) - x).square() for k in (1, 2, 4, 8)]
+    whole, first = mse_by_prefix(tok, x), mse_by_prefix(tok, x, steps=16)
+    assert list(first) == ["1", "2", "4", "8"]
+    for k, e in zip(first, err, strict=True):
+        assert first[k] == pytest.approx(e[:, :16].mean().item(), rel=1e-5)
+        assert whole[k] == pytest.approx(e.mean().item(), rel=1e-5)
+    assert mse_by_prefix(tok, x, steps=32) == pytest.approx(whole, rel=1e-6)
+    for bad in (0, 33):
+        with pytest.raises(ValueError, match=rf"steps must be in \[1, H=32\], got {bad}"):
+            mse_by_prefix(tok, x, steps=bad)
+
+
 def test_decoder_keeps_its_constant_first_half_until_a_weight_changes():
     tok = make("oat").eval()
     ids = tok.encode(smooth_chunks(3, 32, 4))

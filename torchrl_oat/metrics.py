@@ -46,6 +46,8 @@ def mse_by_prefix(tok: ChunkTokenizer, x: torch.Tensor, prefixes: Sequence[int] 
     """Normalised MSE of ``x [N, H, D]`` reconstructed from the first ``k`` ids, per ``k`` (``"full"`` if the
     tokenizer is not prefix-decodable); ``steps`` scores only the first so many actions of each chunk (the part
     a policy executes)."""
+    if steps is not None and not 1 <= steps <= x.shape[1]:
+        raise ValueError(f"steps must be in [1, H={x.shape[1]}], got {steps}")
     ids = _batched(tok.encode_normalized, x)
 
     def mse(recon: torch.Tensor) -> float:
