@@ -301,11 +301,13 @@ def main(args: Args) -> dict:
         "bf16": use_bf16(args.bf16, device),
         "ranks": distributed.world_size(),
     }
-    report.write_json(out / "results.json", results)
-    report.write_text(out / "results.md", report.results_table(results))
-    report.plot_success_latency(results, out / "success_latency.png")
+    # another decoding of the same run reports beside the default one, never over it
+    path = out / f"results{decoding}.json"
+    report.write_json(path, results)
+    report.write_text(path.with_suffix(".md"), report.results_table(results))
+    report.plot_success_latency(results, out / f"success_latency{decoding}.png")
     print(report.results_table(results))
-    print(f"results -> {out / 'results.json'} ({results['wall_s']:.0f} s)")
+    print(f"results -> {path} ({results['wall_s']:.0f} s)")
     distributed.shutdown()
     return results
 

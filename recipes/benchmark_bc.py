@@ -210,6 +210,11 @@ def main(args: Args) -> dict:
         raise SystemExit(f"--tokenizers: {err}") from None
     if bad:
         raise SystemExit(f"unknown --tokenizers {bad}; valid: {', '.join(METHODS)} (a kind may add @bN)")
+    decoding = [f for f in shlex.split(args.bc_args) if f.split("=")[0] in ("--greedy", "--greedy-after")]
+    if decoding:
+        raise SystemExit(f"--bc-args {decoding}: the benchmark evaluates with the paper's decoding (every id drawn); "
+                         "evaluate another decoding with bc_oat.py --greedy / --greedy-after on its run "
+                         "directories (its results go to results-greedy*.json, beside the benchmark's)")
     if args.quick:
         args.demos_per_task = 2  # what bc_oat --quick generates, so the shared demo directories say so
     if args.out == "runs/benchmark_bc":

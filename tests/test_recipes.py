@@ -158,6 +158,13 @@ def test_bc_oat_quick(bc_quick_run):
     again = here("bc_oat", "--quick", "--out", str(out), "--demos-dir", str(out.parent / "demos"))
     assert "| k | success |" in again
     assert json.loads((out / "results.json").read_text())["success_by_prefix"] == results["success_by_prefix"]
+    # another decoding of the same run reports beside the default one, not over it
+    here("bc_oat", "--quick", "--out", str(out), "--demos-dir", str(out.parent / "demos"), "--prefixes", "8",
+         "--greedy-after", "1")
+    other = json.loads((out / "results-greedy-after1.json").read_text())
+    assert set(other["success_by_prefix"]) == {"8"} and other["config"]["greedy_after"] == 1
+    assert json.loads((out / "results.json").read_text())["success_by_prefix"] == results["success_by_prefix"]
+    assert (out / "eval" / "k8-greedy-after1.json").exists() and (out / "results-greedy-after1.md").exists()
 
 
 def test_bc_oat_trains_the_same_whether_it_generates_or_loads_its_demos(bc_quick_run, tmp_path):
@@ -413,6 +420,8 @@ def test_benchmark_bc_quick_end_to_end(bc_quick_run, tmp_path):
 
 def test_benchmark_bc_rejects_unknown_methods(tmp_path):
     assert "unknown --tokenizers ['vq']" in refusal("benchmark_bc", "--tokenizers", "oat", "vq", "--out", str(tmp_path))
+    assert "the benchmark evaluates with the paper's decoding" in refusal(
+        "benchmark_bc", "--bc-args=--greedy-after 1", "--out", str(tmp_path))
 
 
 def test_benchmark_bc_block_methods_run_after_their_plain_run(tmp_path):
