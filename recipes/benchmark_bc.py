@@ -236,9 +236,9 @@ def main(args: Args) -> dict:
     command = "python recipes/benchmark_bc.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     kind = f"multimodal demos ({args.styles} expert styles)" if args.styles > 1 else "scripted-expert demos"
     header = (f"Behaviour cloning on {args.suite} {args.tasks}, {args.demos_per_task} {kind} per task, seeds "
-              f"{', '.join(map(str, args.seeds))}; `{command}`; {machine['cpu']} (AMX: {machine['amx']}, native "
-              f"bf16: {machine.get('native_bf16')}, {machine['cpus']} cores), {datetime.date.today().isoformat()}. "
-              "Intervals: 95%, bootstrap over "
+              f"{', '.join(map(str, args.seeds))}; `{command}`; {report.cpu_name(machine)}, AMX {machine['amx']}, "
+              f"native bf16 {machine.get('native_bf16')}, {machine['cpus']} cores, {datetime.date.today().isoformat()}."
+              " Intervals: 95%, bootstrap over "
               "seeds and episodes (success) or Student-t over seeds (MSE).")
     result = {"table": table, "command": command, "machine": machine, "date": datetime.date.today().isoformat(),
               "seeds": args.seeds, "styles": args.styles, "quick": args.quick}

@@ -307,7 +307,7 @@ def main(args: Args) -> dict:
               "date": datetime.date.today().isoformat()}
     header = (f"{len(per_run)} run(s) ({', '.join(per_run)}), {args.episodes} episodes per task each; latency: "
               f"batch 1, each decision timed by its ids at {args.latency_obs} visited observations, weighted by the "
-              f"ids chosen in the evaluation ({table['machine']['cpu']})")
+              f"ids chosen in the evaluation ({report.cpu_name(table['machine'])})")
     untimed = {n: r["latency_untimed_share"] for n, r in table["configs"].items() if r["latency_untimed_share"]}
     if untimed:
         header += ("\n\nDecisions whose ids were never timed (costed at the fixed prefix's time), largest share over "

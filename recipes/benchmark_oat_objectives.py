@@ -198,7 +198,7 @@ def main(args: Args) -> dict:
     summary = {"rows": rows, "runs": runs, "machine": machine}
     report.write_json(out / "results.json", summary)
     demos = "each seed's own" if args.demos_seed is None else f"seed {args.demos_seed}'s, for every seed"
-    report.write_text(out / "results.md", f"CPU: {machine['cpu']} (AMX: {machine['amx']}); demos: {demos}\n\n"
+    report.write_text(out / "results.md", f"CPU: {report.cpu_name(machine)} (AMX: {machine['amx']}); demos: {demos}\n\n"
                       f"{table(rows)}")
     print(table(rows))
     return summary

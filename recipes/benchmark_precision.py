@@ -69,7 +69,7 @@ def main(args: Args) -> dict:
               "train_chunks_per_s": {kind: {name: statistics.median(v) for name, v in r.items()}
                                      for kind, r in rates.items()},
               "machine": machine, "rounds": args.rounds, "steps": args.steps, "quick": args.quick}
-    print(f"{machine['cpu']} ({result['cpu_capability']}): native bf16 {result['native_bf16']} -> training "
+    print(f"{report.cpu_name(machine)} ({result['cpu_capability']}): native bf16 {result['native_bf16']} -> training "
           f"default {'bf16' if result['native_bf16'] else 'fp32'}")
     print(f"512x512 matmul: fp32 {result['matmul_ms']['fp32']:.2f} ms, bf16 {result['matmul_ms']['bf16']:.2f} ms")
     for kind, r in result["train_chunks_per_s"].items():

@@ -173,7 +173,7 @@ def ddp_runs(args: Args, out: Path) -> list[dict]:
 
 
 def table(results: dict) -> str:
-    lines = [f"Machine: {results['machine']['cpu']}; agent {results['config']['agent']}.", ""]
+    lines = [f"Machine: {report.cpu_name(results['machine'])}; agent {results['config']['agent']}.", ""]
     if "collect" in results:
         lines += ["| engine | workers | simulator steps/s | start-up s |", "|---|---|---|---|"]
         lines += [f"| {r['engine']} | {r['workers']} | {r['steps_per_s']:.0f} | {r['startup_s']:.1f} |"

@@ -342,6 +342,8 @@ def test_benchmark_precision_recipe(tmp_path):
     stdout = run("recipes/benchmark_precision.py", "--quick", "--kinds", "oat", "--out", str(out))
     results = json.loads(out.read_text())
     assert results["native_bf16"] is native_bf16(torch.device("cpu")) is results["machine"]["native_bf16"]
+    if Path("/proc/cpuinfo").exists():  # Linux: the generation behind a shared model name
+        assert results["machine"]["cpu_family"].isdigit() and results["machine"]["cpu_model"].isdigit()
     assert all(v > 0 for v in results["train_chunks_per_s"]["oat"].values()) and results["matmul_ms"]["bf16"] > 0
     assert f"training default {'bf16' if results['native_bf16'] else 'fp32'}" in stdout
 

@@ -40,13 +40,27 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 
 
 def machine() -> dict:
-    """What a timing or a bf16 result depends on: the CPU model, whether it has AMX, whether it computes bf16
-    natively (AMX or AVX512-BF16: training then runs under bf16 autocast by default), cores and torch threads."""
+    """What a timing or a bf16 result depends on: the CPU model (with its family and model numbers, which tell
+    apart CPU generations sold under one name, e.g. ``AMD EPYC`` Zen 3 and Zen 5), whether it has AMX, whether it
+    computes bf16 natively (AMX or AVX512-BF16: training then runs under bf16 autocast by default), cores and
+    torch threads."""
     info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    cpu = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")),
-               platform.processor() or platform.machine())
-    return {"cpu": cpu, "amx": "amx_bf16" in info, "native_bf16": native_bf16(torch.device("cpu")),
-            "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads()}
+
+    def field(name: str) -> str | None:
+        return next((line.split(":", 1)[1].strip() for line in info.splitlines()
+                     if line.split(":", 1)[0].strip() == name), None)
+
+    return {"cpu": field("model name") or platform.processor() or platform.machine(),
+            "cpu_family": field("cpu family"), "cpu_model": field("model"), "amx": "amx_bf16" in info,
+            "native_bf16": native_bf16(torch.device("cpu")), "cpus": os.cpu_count(),
+            "torch_threads": torch.get_num_threads()}
+
+
+def cpu_name(info: dict) -> str:
+    """``machine()``'s CPU as one label: ``AMD EPYC (family 26, model 2)`` (the name alone where the numbers are
+    unknown, as in results written before they were recorded)."""
+    numbers = info.get("cpu_family"), info.get("cpu_model")
+    return info["cpu"] + (f" (family {numbers[0]}, model {numbers[1]})" if all(numbers) else "")
 
 
 def subplots(*args, **kwargs):
