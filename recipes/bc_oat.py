@@ -44,7 +44,7 @@ from torchrl_oat.tokenizers import REGISTRY, load_tokenizer
 from torchrl_oat.tokenizers.factory import KINDS
 from torchrl_oat.tokenizers.oat_config import OAT_REFERENCE
 from torchrl_oat.training import TrainConfig, checkpoint_seconds
-from torchrl_oat.windows import DemoWindows
+from torchrl_oat.windows import HORIZON, DemoWindows
 
 
 @dataclass
@@ -149,6 +149,8 @@ def main(args: Args) -> dict:
         raise SystemExit(f"--code-smoothing needs FSQ ids ({lattice}), not --tokenizer {args.tokenizer}")
     if not 0.0 <= args.code_smoothing <= 1.0:
         raise SystemExit(f"--code-smoothing must lie in [0, 1], got {args.code_smoothing}")
+    if not 1 <= args.num_exec <= HORIZON:
+        raise SystemExit(f"--num-exec must lie in [1, {HORIZON}] (the actions of a chunk), got {args.num_exec}")
     try:
         device = distributed.init(args.device)  # joins torchrun's process group when started by torchrun
     except ValueError as err:

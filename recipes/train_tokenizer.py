@@ -29,7 +29,7 @@ from torchrl_oat.device import module_device
 from torchrl_oat.tokenizer_training import train_config, train_tokenizer
 from torchrl_oat.tokenizers.factory import KINDS
 from torchrl_oat.training import checkpoint_seconds
-from torchrl_oat.windows import DemoWindows
+from torchrl_oat.windows import HORIZON, DemoWindows
 
 
 @dataclass
@@ -44,7 +44,7 @@ class Args:
     """Tokenizer config overrides, ``field=value,...`` (e.g. ``patch_steps=8,levels=3``)."""
     steps: int | None = None
     """Training steps (default: the kind's CPU-sized default)."""
-    horizon: int = 32
+    horizon: int = HORIZON
     """Chunk length H."""
     num_exec: int = 16
     """Actions a policy executes per chunk: the validation MSE is also reported over these first ones."""
@@ -65,6 +65,8 @@ class Args:
 def main(args: Args) -> None:
     if args.tokenizer not in KINDS:
         raise SystemExit(f"--tokenizer must be one of {', '.join(KINDS)}, got {args.tokenizer!r}")
+    if not 1 <= args.num_exec <= args.horizon:
+        raise SystemExit(f"--num-exec must lie in [1, --horizon {args.horizon}], got {args.num_exec}")
     try:
         device = distributed.init(args.device)
     except ValueError as err:

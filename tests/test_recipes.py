@@ -91,6 +91,11 @@ def tokenizer_files(mw_demos_dir, tmp_path_factory):
     return files
 
 
+def test_train_tokenizer_refuses_an_executed_part_longer_than_the_chunk(tmp_path):
+    flags = ("--demos", str(tmp_path / "none"), "--out", str(tmp_path / "t.pt"), "--horizon", "16", "--num-exec", "17")
+    assert "--num-exec must lie in [1, --horizon 16], got 17" in refusal("train_tokenizer", *flags)
+
+
 def test_train_tokenizer_recipe_writes_loadable_files_and_logs(tokenizer_files):
     from torchrl_oat.tokenizers import load_tokenizer
 
@@ -294,7 +299,8 @@ def test_bc_oat_quick_on_dm_control(tmp_path):
                                                (["--tokenizer", "none", "--greedy-after", "1"],
                                                 "--greedy-after takes a count of ids >= 0, for a token policy"),
                                                (["--greedy", "--greedy-after", "1"], "not with --tokenizer none or"),
-                                               (["--greedy-after", "-1"], "--greedy-after takes a count")])
+                                               (["--greedy-after", "-1"], "--greedy-after takes a count"),
+                                               (["--num-exec", "33"], "--num-exec must lie in [1, 32]")])
 def test_bc_oat_rejects_bad_flags(tmp_path, flags, message):
     assert message in refusal("bc_oat", *flags, "--out", str(tmp_path))
     assert not any(tmp_path.iterdir()), "a refused run writes nothing"

@@ -99,6 +99,10 @@ IMBALANCE = 2.0
 of the smallest (MetaWorld MT4: 1.5, uniform; dm_control's scripted set: 17, balanced)."""
 
 
+HORIZON = 32
+"""The default chunk length ``H`` (actions per window)."""
+
+
 class DemoWindows:
     """Windows over a demo set with an episode-level train/val split.
 
@@ -118,7 +122,7 @@ class DemoWindows:
         train_actions: the raw actions of the train episodes ``[N_train, D]`` (to fit normalisers on).
     """
 
-    def __init__(self, demos: Demos, *, obs_horizon: int = 2, horizon: int = 32, val_fraction: float = 0.1,
+    def __init__(self, demos: Demos, *, obs_horizon: int = 2, horizon: int = HORIZON, val_fraction: float = 0.1,
                  seed: int = 0, balance_tasks: bool | None = None):
         self.obs_horizon, self.horizon = obs_horizon, horizon
         self.suite: str | None = demos.meta.get("suite")
