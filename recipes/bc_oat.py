@@ -220,9 +220,9 @@ def main(args: Args) -> dict:
                        "tokens_per_chunk": metrics.token_stats(tok, val_x)["tokens_per_chunk"],
                        "val_mse_by_prefix": mse, "val_executed_mse_by_prefix": executed}
         print(f"tokenizer {tok.kind}: K={tok.num_tokens}, V={tok.vocab_size}; validation MSE by prefix: "
-              + ", ".join(f"k={k}: {v:.4f}" for k, v in mse.items()))
+              + metrics.format_by_prefix(mse))
         print(f"  on the {args.num_exec} executed actions: "
-              + ", ".join(f"k={k}: {v:.4f}" for k, v in executed.items()))
+              + metrics.format_by_prefix(executed))
         if args.greedy_after is not None and args.greedy_after > tok.num_tokens:
             raise SystemExit(f"--greedy-after {args.greedy_after} exceeds the tokenizer's {tok.num_tokens} ids")
 

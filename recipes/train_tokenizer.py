@@ -96,8 +96,8 @@ def main(args: Args) -> None:
         val = tok.normalizer.normalize(windows.val[keys.ACTION_CHUNK_KEY].to(module_device(tok)))
         mse = metrics.mse_by_prefix(tok, val)
         executed = metrics.mse_by_prefix(tok, val, steps=args.num_exec)
-        print("validation MSE by prefix: " + ", ".join(f"k={k}: {v:.4f}" for k, v in mse.items()))
-        print(f"  on the first {args.num_exec} actions: " + ", ".join(f"k={k}: {v:.4f}" for k, v in executed.items()))
+        print("validation MSE by prefix: " + metrics.format_by_prefix(mse))
+        print(f"  on the first {args.num_exec} actions: " + metrics.format_by_prefix(executed))
         report.write_json(out.with_suffix(".json"), {
             "kind": tok.kind, "num_tokens": tok.num_tokens, "vocab_size": tok.vocab_size, "seed": args.seed,
             "demos": args.demos, "fields": model, "overrides": overrides, "train_seconds": seconds,

@@ -58,6 +58,11 @@ def mse_by_prefix(tok: ChunkTokenizer, x: torch.Tensor, prefixes: Sequence[int] 
     return {str(k): mse(_batched(tok.decode_normalized, ids[:, :k])) for k in prefix_lengths_for(tok, prefixes)}
 
 
+def format_by_prefix(values: dict[str, float]) -> str:
+    """``{"1": 0.1, "8": 0.01}`` → ``"k=1: 0.1000, k=8: 0.0100"`` (what the recipes print of :func:`mse_by_prefix`)."""
+    return ", ".join(f"k={k}: {v:.4f}" for k, v in values.items())
+
+
 def position_entropy(tok: ChunkTokenizer, x: torch.Tensor) -> list[float]:
     """Normalised entropy of the ids at each position ``[K]`` over chunks ``x [N, H, D]`` (fixed-length
     tokenizers): a position whose entropy sits near 0 carries almost nothing (a collapsed register)."""
