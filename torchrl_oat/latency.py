@@ -9,14 +9,13 @@ chose where it was evaluated.
 
 from __future__ import annotations
 
-import time
-
 import torch
 from tensordict import TensorDict
+from torch.utils.benchmark import Timer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_oat.depth import DepthRule
-from torchrl_oat.device import module_device, synchronize
+from torchrl_oat.device import module_device
 from torchrl_oat.keys import ACTION_TOKENS_KEY, PAD
 
 
@@ -25,20 +24,25 @@ def decision_times(agent, observation: TensorDict, *, prefix: int | None = None,
     """Wall times (ms) of ``repeats`` decisions at the batch of ``observation`` (after ``warmup`` untimed ones),
     and the ids the first row of each wrote (``k`` for a fixed prefix; the rule's or the stop head's choice
     where a decision may stop early; 0 for an agent that writes raw chunks). See :func:`decision_latency`."""
-    times, used = [], []
+    times, used, last = [], [], {}
     actor = agent.actor(prefix, depth, compiled=compiled)
     device = module_device(agent.policy)
-    observation = observation.to(device)
+
+    def decide(td: TensorDict) -> None:
+        last["td"] = actor(td)
+        agent.chunk(last["td"], compiled)
+
+    # torch's Timer synchronises the accelerator around the timed call and holds this process's thread count;
+    # the clone of the observation (its setup) is not timed, and each call's own two warm-up decisions are not
+    # either. One decision per measurement keeps the ids each timed decision used.
+    timer = Timer("decide(observation.clone())", globals={"decide": decide, "observation": observation.to(device)},
+                  num_threads=torch.get_num_threads())
     with set_exploration_type(ExplorationType.RANDOM), torch.inference_mode():
-        for i in range(warmup + repeats):
-            td = observation.clone()
-            tick = time.perf_counter()
-            td = actor(td)
-            agent.chunk(td, compiled)
-            synchronize(device)
-            if i >= warmup:
-                times.append(1000.0 * (time.perf_counter() - tick))
-                used.append(_ids_used(td))
+        for _ in range(warmup):
+            decide(observation.to(device))
+        for _ in range(repeats):
+            times.append(1000.0 * timer.timeit(1).median)
+            used.append(_ids_used(last["td"]))
     return times, used
 
 

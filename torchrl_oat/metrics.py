@@ -21,6 +21,7 @@ import time
 from collections.abc import Sequence
 
 import torch
+from torch.utils.benchmark import Timer
 
 from torchrl_oat.device import autocast, module_device, synchronize
 from torchrl_oat.keys import PAD
@@ -135,17 +136,14 @@ def token_stats(tok: ChunkTokenizer, x: torch.Tensor) -> dict[str, float]:
 
 
 def codec_speed(tok: ChunkTokenizer, x: torch.Tensor, batch: int, seconds: float = 1.0) -> dict[str, float]:
-    """Encode and decode throughput (chunks/s) at ``batch`` on normalised chunks ``x``."""
+    """Encode and decode throughput (chunks/s) at ``batch`` on normalised chunks ``x``: the median time per call
+    of torch's ``Timer.blocked_autorange`` over at least ``seconds``."""
     xb = x[:batch] if x.shape[0] >= batch else x.repeat(math.ceil(batch / x.shape[0]), 1, 1)[:batch]
     ids = tok.encode_normalized(xb)
     out = {}
-    for name, fn in (("encode", lambda: tok.encode_normalized(xb)), ("decode", lambda: tok.decode_normalized(ids))):
-        fn()
-        n, start = 0, time.perf_counter()
-        while time.perf_counter() - start < seconds:
-            fn()
-            n += 1
-        out[f"{name}_chunks_per_s_b{batch}"] = n * batch / (time.perf_counter() - start)
+    for name, stmt in (("encode", "tok.encode_normalized(xb)"), ("decode", "tok.decode_normalized(ids)")):
+        timer = Timer(stmt, globals={"tok": tok, "xb": xb, "ids": ids}, num_threads=torch.get_num_threads())
+        out[f"{name}_chunks_per_s_b{batch}"] = batch / timer.blocked_autorange(min_run_time=seconds).median
     return out
 
 
