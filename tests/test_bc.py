@@ -4,7 +4,8 @@ import torch
 
 from torchrl_oat import keys
 from torchrl_oat.bc import bc_data, build_policy, train_policy
-from torchrl_oat.chunk_policy import NORMALIZED_CHUNK_KEY, ChunkPolicy
+from torchrl_oat.chunk_policy import ChunkPolicy
+from torchrl_oat.keys import NORMALIZED_CHUNK_KEY
 from torchrl_oat.policy import PAD, TokenPolicy
 from torchrl_oat.tokenizer_training import train_tokenizer
 from torchrl_oat.training import TrainConfig

@@ -31,7 +31,7 @@ from tensordict import TensorDict
 from torchrl.objectives import BCLoss
 
 from torchrl_oat import distributed, keys
-from torchrl_oat.chunk_policy import NORMALIZED_CHUNK_KEY, ChunkPolicy
+from torchrl_oat.chunk_policy import ChunkPolicy
 from torchrl_oat.device import module_device, resolve_device
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.objectives import TokenBCLoss, code_kernel
@@ -72,7 +72,7 @@ def bc_data(windows: DemoWindows, tokenizer: ChunkTokenizer | None, split: str =
                                                                       keys.ACTION_CHUNK_KEY)
     if tokenizer is None:
         normalizer = normalizer or ActionNormalizer.fit(windows.train_actions)
-        data.set(NORMALIZED_CHUNK_KEY, normalizer.normalize(data.get(keys.ACTION_CHUNK_KEY)))
+        data.set(keys.NORMALIZED_CHUNK_KEY, normalizer.normalize(data.get(keys.ACTION_CHUNK_KEY)))
         return data
     tokenize, device = OATTokenize(tokenizer), module_device(tokenizer)
     return torch.cat([tokenize(part.to(device)).cpu() for part in data.split(ENCODE_BATCH)])
@@ -97,7 +97,7 @@ def bc_loss(policy: TokenPolicy | ChunkPolicy, tokenizer: ChunkTokenizer | None 
     if code_smoothing:
         raise ValueError("code smoothing applies to token policies, not the continuous baseline")
     loss = BCLoss(policy, loss_function="mse")
-    loss.set_keys(action=NORMALIZED_CHUNK_KEY)
+    loss.set_keys(action=keys.NORMALIZED_CHUNK_KEY)
     return loss
 
 

@@ -28,8 +28,6 @@ from torchrl_oat.checkpoint import load_module, save_module
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.obs_encoder import ObsEncoder
 
-NORMALIZED_CHUNK_KEY = ("vla_action", "chunk_normalized")
-"""The chunk in the normalised action space ``[*B, H, D]`` (what the regression loss compares)."""
 FILE_FORMAT = "torchrl_oat.chunk_policy/1"
 
 
@@ -62,7 +60,7 @@ class ChunkPolicy(TensorDictModuleBase):
         self.config = {"obs_dim": obs_dim, "num_tasks": num_tasks, "horizon": horizon, "action_dim": action_dim,
                        "obs_horizon": obs_horizon, "width": width}
         self.in_keys = [keys.OBS_HISTORY, keys.TASK]
-        self.out_keys = [NORMALIZED_CHUNK_KEY, keys.ACTION_CHUNK_KEY]
+        self.out_keys = [keys.NORMALIZED_CHUNK_KEY, keys.ACTION_CHUNK_KEY]
         self.horizon, self.action_dim = horizon, action_dim
         self.action_normalizer = action_normalizer
         normalizer = obs_normalizer or ActionNormalizer(-torch.ones(obs_dim), torch.ones(obs_dim))
@@ -75,7 +73,7 @@ class ChunkPolicy(TensorDictModuleBase):
         batch = tensordict.batch_size
         memory = self.encoder(obs.reshape(-1, *obs.shape[-2:]), task.reshape(-1, task.shape[-1]))  # [B, To, d]
         x = self.head(memory.flatten(1)).view(*batch, self.horizon, self.action_dim)  # [*B, H, D]
-        tensordict.set(NORMALIZED_CHUNK_KEY, x)
+        tensordict.set(keys.NORMALIZED_CHUNK_KEY, x)
         tensordict.set(keys.ACTION_CHUNK_KEY, self.action_normalizer.unnormalize(x.detach().clamp(-1.0, 1.0)))
         return tensordict
 

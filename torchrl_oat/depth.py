@@ -49,8 +49,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_oat import keys
-from torchrl_oat.keys import DEPTH_KEY, PAD
-from torchrl_oat.policy import LOG_PROB_KEY, TOKEN_LOG_PROB_KEY
+from torchrl_oat.keys import DEPTH_KEY, LOG_PROB_KEY, PAD, TOKEN_LOG_PROB_KEY
 from torchrl_oat.wrapper import Wrapper
 
 MEASURES = ("max_prob", "entropy")

@@ -27,7 +27,8 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import ClipPPOLoss, LossModule
 
 from torchrl_oat import keys
-from torchrl_oat.policy import PAD, TOKEN_LOG_PROB_KEY, TokenPolicy
+from torchrl_oat.keys import PAD, TOKEN_LOG_PROB_KEY
+from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.token_dist import TokenDist, after_end
 
 IGNORE = -100

@@ -45,7 +45,7 @@ Examples:
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict
 
 import torch
@@ -58,7 +58,8 @@ from torchrl_oat import keys
 from torchrl_oat.checkpoint import load_module, save_module
 from torchrl_oat.compiled import Compiled
 from torchrl_oat.config import make_config
-from torchrl_oat.keys import DEPTH_KEY, PAD
+from torchrl_oat.decoding import StopRule, decide_ids
+from torchrl_oat.keys import DEPTH_KEY, LOG_PROB_KEY, PAD, TOKEN_LOG_PROB_KEY
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.obs_encoder import ObsEncoder
 from torchrl_oat.policy_config import TokenPolicyConfig
@@ -68,13 +69,6 @@ from torchrl_oat.top_k import TopKSampling
 from torchrl_oat.transformer import Block, additive, block_causal_mask, ff_width, step_linear
 from torchrl_oat.wrapper import Wrapper
 
-TOKEN_LOG_PROB_KEY = ("vla_action", "token_log_prob")
-"""Per-token log-probabilities ``[*B, k]`` of the ids the policy wrote (0 after a sequence's end)."""
-LOG_PROB_KEY = "action_log_prob"
-"""Their sum ``[*B]``: the log-probability of the whole id sequence (TorchRL's default log-prob key)."""
-StopRule = Callable[[int, torch.Tensor, torch.Tensor], "torch.Tensor | None"]
-"""``stop(i, ids [B, i], logp [B, n, V']) -> ended rows [B] | None``; ``logp`` of the next block, or of the block
-just drawn where ``stop.reads == "drawn"`` (see :meth:`TokenPolicy.sample`)."""
 FILE_FORMAT = "torchrl_oat.policy/2"
 """Version 2: the decoder is the package's :class:`~torchrl_oat.transformer.Block` (version 1 files do not load)."""
 
@@ -272,82 +266,12 @@ class TokenPolicy(TensorDictModuleBase):
         if why:
             raise ValueError(f"the compiled decision writes fixed-length ids with the KV cache; not with {why}")
 
-    def _decide(self, obs: torch.Tensor, task: torch.Tensor, uniforms: torch.Tensor | None, k: int,
-                greedy_after: int | None, use_cache: bool = True,
-                stop: StopRule | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`sample` on tensors: ``obs [B, To, O]``, ``task [B, T]``; ``uniforms [B, k]`` (``None``:
-        every id is the argmax). Only tensors and Python numbers, so that it compiles."""
-        mk, mv = self._memory_of(obs, task)
-        B, d, h, b = mk.shape[1], self.pos.shape[-1], self.blocks[0].heads, self.block_size
-        greedy = uniforms is None
-        device = mk.device
-        ids = torch.full((B, k), PAD, dtype=torch.long, device=device)
-        logps = torch.zeros(B, k, device=device)
-        ended = torch.zeros(B, dtype=torch.bool, device=device)  # rows past their EOS, or stopped
-        ragged = self.eos is not None or stop is not None or self.stop_head is not None
-        after_draw = stop is not None and getattr(stop, "reads", "next") == "drawn"
-        x = self.embed.weight[self.bos].expand(B, min(b, k), d) + self.pos[: min(b, k)]  # [B, n, d]: the 1st block
-        cache = x.new_empty(len(self.blocks), 2, B, h, k, d // h) if use_cache else None
-        weights = [block.step_weights() for block in self.blocks] if use_cache else None
-        head = self.embed.weight[: self.num_outputs]  # gathered once per decision, as the blocks' weights
-        for i in range(0, k, b):  # one forward pass per block of n = min(b, k - i) ids at i..i+n-1
-            n = min(b, k - i)
-            if use_cache:
-                for j, block in enumerate(self.blocks):
-                    x = block.step(x, cache[j], i, (mk[j], mv[j]), weights[j])
-            else:
-                x = self.embed(self._inputs(ids[:, : i + n].clamp_min(0))) + self.pos[: i + n]  # [B, i + n, d]
-                for j, block in enumerate(self.blocks):
-                    x = block(x, mask=self.causal[: i + n, : i + n], context_kv=(mk[j], mv[j]))
-            logits = self.sampling.scale(self._head(x[:, -n:], head))  # [B, n, V_out]
-            support, index = self.sampling.support(logits)  # [B, n, V']
-            if stop is not None and i > 0 and not after_draw:
-                rows = stop(i, ids[:, :i], support)
-                if rows is not None:
-                    ended = ended | rows
-                    if ended.all():
-                        break
-            go = None  # log(1 - σ(s)) of the rows that may stop here
-            if self.stop_head is not None and i in self.stop_lengths:
-                halt, stop_logp, go = self.stop_head.decide(self.stop_head.logit(self.norm(x[:, -n])), greedy)
-                halt = halt & ~ended  # position i's state decides
-                logps[:, i] = torch.where(halt, stop_logp, 0.0)  # the first PAD carries the stop
-                ended = ended | halt
-                if ended.all():
-                    break
-            tail = greedy or (greedy_after is not None and i >= greedy_after)  # the whole block is argmax
-            tok, logp = self.sampling.pick(support, index, tail, None if tail else uniforms[:, i : i + n])  # [B, n]
-            if not tail and greedy_after is not None and i + n > greedy_after:  # a block across the boundary
-                late = torch.arange(i, i + n, device=device) >= greedy_after  # [n]
-                best, best_logp = self.sampling.pick(support, index, True)
-                tok, logp = torch.where(late, best, tok), torch.where(late, best_logp, logp)
-            if go is not None:
-                logp[:, 0] += go
-            if not ragged:  # fixed length: no sequence ends early
-                ids[:, i : i + n], logps[:, i : i + n] = tok, logp
-            else:
-                ids[:, i : i + n] = torch.where(ended[:, None], PAD, tok)
-                logps[:, i : i + n] = torch.where(ended[:, None], logps[:, i : i + n], logp)
-                if self.eos is not None:  # b = 1
-                    ended = ended | (tok[:, 0] == self.eos)
-                    if ended.all():
-                        break
-                if after_draw and i + n < k:  # decide on what was drawn, before the next block's pass
-                    rows = stop(i + n, ids[:, : i + n], support)
-                    if rows is not None:
-                        ended = ended | rows
-                        if ended.all():
-                            break
-            if use_cache and i + n < k:  # the next block's inputs: this block's ids
-                m = min(b, k - i - n)
-                x = self.embed(tok[:, :m]) + self.pos[i + n : i + n + m]  # [B, m, d]
-        if self.eos is not None:
-            ids = ids.masked_fill(ids == self.eos, PAD)  # the tokenizer's own end marker
-        return ids, logps
+    _decide = decide_ids
+    """The decision loop on tensors (:func:`~torchrl_oat.decoding.decide_ids`)."""
 
-    compiled_decision = Compiled(_decide, "the token policy's decision")
-    """:meth:`_decide` (with the cache, no stop rule) as one program compiled by Inductor at its first call for each
-    ``k``, batch size and decoding (:class:`~torchrl_oat.compiled.Compiled`; eager where compiling fails)."""
+    compiled_decision = Compiled(decide_ids, "the token policy's decision")
+    """:attr:`_decide` (with the cache, no stop rule) as one program compiled by Inductor at its first call for
+    each ``k``, batch size and decoding (:class:`~torchrl_oat.compiled.Compiled`; eager where compiling fails)."""
 
     def forward(self, tensordict: TensorDictBase, num_tokens: int | None = None,
                 greedy_after: int | None = None, compiled: bool = False) -> TensorDictBase:
