@@ -11,7 +11,6 @@ prefix length, and one validation chunk reconstructed from 1, 2, 4 and 8 tokens 
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -120,10 +119,7 @@ def main(args: Args) -> None:
         results[name] = measure(tok, val_x, val_raw, pad, args)
     print(table(results))
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(results, indent=2))
-    tmp.replace(out)
+    report.write_json(out, results)
     first = next(iter(toks.values()))
     plot(results, toks, first.normalizer.normalize(val_raw), out)
     print(f"results -> {out}")

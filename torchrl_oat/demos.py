@@ -39,6 +39,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from tqdm.auto import tqdm
 
 from torchrl_oat import keys
+from torchrl_oat.checkpoint import write_atomic
 from torchrl_oat.envs import DEFAULT_MAX_STEPS, episode_seed, make_env, resolve_tasks
 from torchrl_oat.experts import check_experts, make_expert
 from torchrl_oat.experts.styles import StyledExpert, chunk_spread
@@ -84,12 +85,6 @@ def check_finite(td: TensorDict, what: str) -> None:
     for key, value in td.items(include_nested=True, leaves_only=True):
         if value.is_floating_point() and not torch.isfinite(value).all():
             raise ValueError(f"{what}: entry {key!r} contains NaN/inf")
-
-
-def _atomic_torch_save(obj, path: Path) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def episode_style(reset_seed: int, styles: int) -> int:
@@ -205,7 +200,7 @@ def generate_demos(
                                               max_steps=max_steps, success_hold=success_hold,
                                               styles=styles, progress=progress)
             stats[task]["seconds"] = time.perf_counter() - start
-            _atomic_torch_save((traj, stats[task]), shard)
+            write_atomic((traj, stats[task]), shard)
         trajs.append(traj)
 
     data = torch.cat(trajs)
