@@ -40,7 +40,7 @@ def decide_ids(policy: TokenPolicy, obs: torch.Tensor, task: torch.Tensor, unifo
                stop: StopRule | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """:meth:`TokenPolicy.sample` on tensors: ``obs [B, To, O]``, ``task [B, T]``; ``uniforms [B, k]`` (``None``:
     every id is the argmax). Only tensors and Python numbers, so that it compiles."""
-    mk, mv = policy._memory_of(obs, task)
+    mk, mv = policy.memory_of(obs, task)
     B, d, h, b = mk.shape[1], policy.pos.shape[-1], policy.blocks[0].heads, policy.block_size
     greedy = uniforms is None
     device = mk.device
@@ -59,10 +59,10 @@ def decide_ids(policy: TokenPolicy, obs: torch.Tensor, task: torch.Tensor, unifo
             for j, block in enumerate(policy.blocks):
                 x = block.step(x, cache[j], i, (mk[j], mv[j]), weights[j])
         else:
-            x = policy.embed(policy._inputs(ids[:, : i + n].clamp_min(0))) + policy.pos[: i + n]  # [B, i + n, d]
+            x = policy.embed(policy.decoder_inputs(ids[:, : i + n].clamp_min(0))) + policy.pos[: i + n]  # [B, i + n, d]
             for j, block in enumerate(policy.blocks):
                 x = block(x, mask=policy.causal[: i + n, : i + n], context_kv=(mk[j], mv[j]))
-        logits = policy.sampling.scale(policy._head(x[:, -n:], head))  # [B, n, V_out]
+        logits = policy.sampling.scale(policy.output_logits(x[:, -n:], head))  # [B, n, V_out]
         support, index = policy.sampling.support(logits)  # [B, n, V']
         if stop is not None and i > 0 and not after_draw:
             rows = stop(i, ids[:, :i], support)

@@ -155,7 +155,7 @@ class TokenPolicy(TensorDictModuleBase):
     # -- pieces --------------------------------------------------------------------------------------
     def _memory(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """Cross-attention keys and values of every layer: 2 x ``[L, B, h, To, d/h]``."""
-        return self._memory_of(*self._observations(td))
+        return self.memory_of(*self._observations(td))
 
     def _observations(self, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         """The checked observation history ``[B, To, O]`` and task ``[B, T]`` of ``td``, batch flattened."""
@@ -165,7 +165,7 @@ class TokenPolicy(TensorDictModuleBase):
                              f"got {tuple(obs.shape)}")
         return obs.reshape(-1, *obs.shape[-2:]), task.reshape(-1, task.shape[-1])
 
-    def _memory_of(self, obs: torch.Tensor, task: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def memory_of(self, obs: torch.Tensor, task: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`_memory` of ``obs [B, To, O]`` and ``task [B, T]``."""
         memory = self.encoder(obs, task)  # [B, To, d]
         B, M, d = memory.shape
@@ -173,12 +173,12 @@ class TokenPolicy(TensorDictModuleBase):
         kv = self.memory_kv(memory).view(B, M, 2, len(self.blocks), h, d // h)
         return kv.permute(2, 3, 0, 4, 1, 5).unbind(0)  # 2 x [L, B, h, To, d/h]
 
-    def _head(self, x: torch.Tensor, head: torch.Tensor | None = None) -> torch.Tensor:
+    def output_logits(self, x: torch.Tensor, head: torch.Tensor | None = None) -> torch.Tensor:
         """Final hidden states ``[B, T, d]`` → raw logits ``[B, T, V_out]`` (tied to the token embedding;
         ``head``: its first ``V_out`` rows, if sliced already)."""
         return step_linear(self.norm(x), self.embed.weight[: self.num_outputs] if head is None else head)
 
-    def _inputs(self, ids: torch.Tensor) -> torch.Tensor:
+    def decoder_inputs(self, ids: torch.Tensor) -> torch.Tensor:
         """Stored ids ``[B, k]`` → decoder inputs ``[BOS x b, t1 .. t_{k-b}]`` ``[B, k]`` (PAD read as EOS)."""
         ids = torch.where(ids == PAD, self.eos if self.eos is not None else 0, ids)
         b = min(self.block_size, ids.shape[1])
@@ -191,7 +191,7 @@ class TokenPolicy(TensorDictModuleBase):
         if not 1 <= k <= self.num_tokens:
             raise ValueError(f"the policy scores 1 to {self.num_tokens} ids per chunk, got {k}")
         mk, mv = self._memory(td)
-        x = self.embed(self._inputs(ids.reshape(-1, k))) + self.pos[:k]  # [B, k, d]
+        x = self.embed(self.decoder_inputs(ids.reshape(-1, k))) + self.pos[:k]  # [B, k, d]
         for i, block in enumerate(self.blocks):
             x = block(x, mask=self.causal[:k, :k], context_kv=(mk[i], mv[i]))
         return x.reshape(*batch, k, -1)
@@ -199,7 +199,7 @@ class TokenPolicy(TensorDictModuleBase):
     def teacher_forced(self, td: TensorDictBase, ids: torch.Tensor | None = None) -> torch.Tensor:
         """Raw logits ``[*B, k, V_out]`` (no temperature, no top-k: what BC trains) for the ids at
         ``("vla_action", "tokens")`` (or ``ids``), each position conditioned on the ids before it."""
-        return self._head(self._hidden(td, ids))
+        return self.output_logits(self._hidden(td, ids))
 
     def logits(self, td: TensorDictBase, ids: torch.Tensor | None = None) -> torch.Tensor:
         """Teacher-forced logits as sampling sees them: temperature-scaled, ``-inf`` outside the top k."""
@@ -210,7 +210,7 @@ class TokenPolicy(TensorDictModuleBase):
         untruncated logits of the ids at ``raw_logits``. With a stop head each position's categorical has one
         more category, STOP (index ``V_out``), which a row's first ``PAD`` is scored as."""
         x = self._hidden(td)
-        raw = self.sampling.scale(self._head(x).float())
+        raw = self.sampling.scale(self.output_logits(x).float())
         if self.stop_head is None:
             return TokenDist(self.sampling.mask(raw), self.eos, raw_logits=raw)
         joint = self.stop_head.joint(self.sampling.mask(raw), self.stop_head.logit(self.norm(x)))
