@@ -135,6 +135,13 @@ def ordered(methods: list[str]) -> list[str]:
     return sorted(set(methods) | set(extra), key=lambda m: (METHODS.index(split_method(m)[0]), split_method(m)[1]))
 
 
+def _val_mse(result: dict, k: str) -> float | None:
+    """The tokenizer's validation MSE behind row ``k`` (a tokenizer that decodes only whole sequences, e.g.
+    QueST, reports it as ``"full"``, its one row)."""
+    mse = result["tokenizer"].get("val_mse_by_prefix") or {}
+    return mse.get(k, mse.get("full") if len(result["success_by_prefix"]) == 1 else None)
+
+
 def aggregate(runs: dict[str, list[dict]]) -> dict:
     """Per method and k: success interval (seeds × episodes), per-task means, MSE, latency, training time."""
     table = {}
@@ -143,8 +150,7 @@ def aggregate(runs: dict[str, list[dict]]) -> dict:
         for k in results[0]["success_by_prefix"]:
             counts = [counts_from_eval(r["success_by_prefix_by_task"][k], r["episodes_by_prefix"][k]) for r in results]
             tasks = list(counts[0])
-            mse = [r["tokenizer"]["val_mse_by_prefix"][k] for r in results
-                   if r["tokenizer"].get("val_mse_by_prefix", {}).get(k) is not None]
+            mse = [m for m in (_val_mse(r, k) for r in results) if m is not None]
             open_loop = [r["open_loop_by_prefix"][k]["executed_mse"] for r in results
                          if k in (r.get("open_loop_by_prefix") or {})]  # runs before it was measured lack it
             rows[k] = {"success": success_interval(counts),

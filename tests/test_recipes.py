@@ -537,3 +537,11 @@ def test_export_import_then_train_on_imported_demos(tmp_path):
     policy = load_agent(tmp_path / "run").policy
     assert (policy.config["dropout"], policy.top_k) == (0.1, 5), "--policy-fields reach the trained policy"
     assert "import_demos:" in refusal("import_demos", "--in", str(tmp_path / "gen"), "--out", str(tmp_path / "x"))
+
+
+def test_benchmark_bc_reads_a_whole_sequence_tokenizers_mse_for_its_one_row():
+    val_mse = recipe("benchmark_bc")._val_mse
+    quest = {"tokenizer": {"val_mse_by_prefix": {"full": 0.03}}, "success_by_prefix": {"8": 0.3}}
+    oat = {"tokenizer": {"val_mse_by_prefix": {"1": 0.1, "8": 0.006}}, "success_by_prefix": {"1": 0.1, "8": 0.5}}
+    assert val_mse(quest, "8") == 0.03 and val_mse(oat, "8") == 0.006 and val_mse(oat, "4") is None
+    assert val_mse({"tokenizer": {}, "success_by_prefix": {"chunk": 0.5}}, "chunk") is None  # the regressor
