@@ -102,6 +102,7 @@ def test_decision_latency_is_measured():
     obs = TensorDict({keys.OBS_HISTORY: torch.zeros(1, 2, 39), keys.TASK: torch.ones(1, 2) / 2}, [1])
     agent = TokenAgent(tok, policy, suite="metaworld", tasks=TASKS, num_exec=4)
     assert decision_latency(agent, obs, repeats=3) > 0
+    assert set(obs.keys(True, True)) == {keys.OBS_HISTORY, keys.TASK}  # the caller's observation is left alone
     chunk = ChunkPolicy(obs_dim=39, num_tasks=2, horizon=4, action_dim=4, width=32).eval()
     assert decision_latency(ChunkAgent(chunk, suite="metaworld", tasks=TASKS, num_exec=4), obs, repeats=3) > 0
 

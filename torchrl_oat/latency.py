@@ -35,11 +35,12 @@ def decision_times(agent, observation: TensorDict, *, prefix: int | None = None,
     # torch's Timer synchronises the accelerator around the timed call and holds this process's thread count;
     # the clone of the observation (its setup) is not timed, and each call's own two warm-up decisions are not
     # either. One decision per measurement keeps the ids each timed decision used.
-    timer = Timer("decide(observation.clone())", globals={"decide": decide, "observation": observation.to(device)},
+    observation = observation.to(device)
+    timer = Timer("decide(observation.clone())", globals={"decide": decide, "observation": observation},
                   num_threads=torch.get_num_threads())
     with set_exploration_type(ExplorationType.RANDOM), torch.inference_mode():
         for _ in range(warmup):
-            decide(observation.to(device))
+            decide(observation.clone())
         for _ in range(repeats):
             times.append(1000.0 * timer.timeit(1).median)
             used.append(_ids_used(last["td"]))
