@@ -33,7 +33,7 @@ from pathlib import Path
 import tyro
 
 from torchrl_oat import report
-from torchrl_oat.stats import counts_from_eval, mean_interval, success_interval
+from torchrl_oat.stats import counts_from_eval, mean_interval, paired_difference, success_interval
 
 ROOT = Path(__file__).resolve().parents[1]
 WALL = "none@wall"
@@ -166,7 +166,27 @@ def aggregate(runs: dict[str, list[dict]]) -> dict:
     return table
 
 
-def markdown(table: dict, header: str) -> str:
+def paired(runs: dict[str, list[dict]]) -> dict:
+    """The first method's last row (its largest k) minus every other method's last row, paired by seed over the
+    seeds both ran (:func:`~torchrl_oat.stats.paired_difference`)."""
+    def last(result: dict) -> tuple[str, dict]:
+        k = list(result["success_by_prefix"])[-1]
+        return k, counts_from_eval(result["success_by_prefix_by_task"][k], result["episodes_by_prefix"][k])
+
+    first, *others = runs
+    reference = {r["config"]["seed"]: r for r in runs[first]}
+    out = {}
+    for method in others:
+        both = [r for r in runs[method] if r["config"]["seed"] in reference]
+        if not both:
+            continue
+        k_a, k_b = last(reference[both[0]["config"]["seed"]])[0], last(both[0])[0]
+        diff = paired_difference([last(reference[r["config"]["seed"]])[1] for r in both], [last(r)[1] for r in both])
+        out[f"{first} k={k_a} - {method} k={k_b}"] = diff | {"seed_ids": [r["config"]["seed"] for r in both]}
+    return out
+
+
+def markdown(table: dict, header: str, differences: dict | None = None) -> str:
     lines = [header, "", "| method | k | success (mean [95% interval]) | seed s.d. | of expert | per task "
              "| tokenizer MSE | open-loop MSE | latency ms | policy steps | train s | seeds × episodes |",
              "|---" * 12 + "|"]
@@ -183,7 +203,13 @@ def markdown(table: dict, header: str) -> str:
                 f"{entry['train_seconds']['mean']:.0f} | "
                 f"{s['seeds']} × {s['episodes'] // s['seeds']} |")
     expert = sum(e["expert_success"] for e in table.values()) / len(table)
-    return "\n".join(lines) + f"\n\nExpert (scripted, demo generation): {expert:.3f} mean success over tasks.\n"
+    text = "\n".join(lines) + f"\n\nExpert (scripted, demo generation): {expert:.3f} mean success over tasks.\n"
+    if differences:
+        text += ("\nPaired by seed (seeds drawn together, each method's episodes per task binomially; 95%):\n\n"
+                 + "".join(f"- {name}: {d['mean']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}] (seeds "
+                           f"{', '.join(map(str, d['seed_ids']))}; per seed "
+                           f"{' / '.join(f'{v:+.3f}' for v in d['per_seed'])})\n" for name, d in differences.items()))
+    return text
 
 
 def plot(table: dict, path: Path) -> None:
@@ -237,7 +263,7 @@ def main(args: Args) -> dict:
     runs = {m: r for m, r in runs.items() if r}
     if not runs:
         raise SystemExit(f"no finished runs under {args.out}")
-    table = aggregate(runs)
+    table, differences = aggregate(runs), paired(runs)
     machine = report.machine()
     command = "python recipes/benchmark_bc.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     kind = f"multimodal demos ({args.styles} expert styles)" if args.styles > 1 else "scripted-expert demos"
@@ -246,9 +272,10 @@ def main(args: Args) -> dict:
               f"native bf16 {machine.get('native_bf16')}, {machine['cpus']} cores, {datetime.date.today().isoformat()}."
               " Intervals: 95%, bootstrap over "
               "seeds and episodes (success) or Student-t over seeds (MSE).")
-    result = {"table": table, "command": command, "machine": machine, "date": datetime.date.today().isoformat(),
+    result = {"table": table, "paired": differences, "command": command, "machine": machine,
+              "date": datetime.date.today().isoformat(),
               "seeds": args.seeds, "styles": args.styles, "quick": args.quick}
-    text = markdown(table, header)
+    text = markdown(table, header, differences)
     targets = [Path(args.out) / "results"] + ([Path(args.docs)] if args.docs else [])
     for base in targets:
         report.write_json(base.with_suffix(".json"), result)

@@ -206,9 +206,12 @@ def test_cached_sampling_equals_the_full_forward_of_the_shared_block():
 
 
 # -- block-wise autoregressive decoding (BAR) ---------------------------------------------------------
-@pytest.mark.parametrize("b", [2, 4, 8])
-def test_bar_cached_sampling_equals_uncached_and_get_dist(b):
-    policy = small(block_size=b)
+@pytest.mark.parametrize(("b", "position_vocab"), [(2, False), (4, False), (8, False), (1, True), (4, True)])
+def test_bar_cached_sampling_equals_uncached_and_get_dist(b, position_vocab):
+    """Also with one id table per position (``position_vocab``), id by id and block-wise."""
+    policy = small(block_size=b, position_vocab=position_vocab)
+    tables = 8 if position_vocab else 1
+    assert policy.embed.num_embeddings == tables * 50 + 1 and policy.heads().shape == (tables, 50, 32)
     for k in (8, 6, 3):  # whole blocks and a partial last block
         for greedy in (False, True):
             torch.manual_seed(5)
@@ -249,6 +252,25 @@ def test_bad_block_sizes_raise():
         small(block_size=2, variable_length=True)
     with pytest.raises(ValueError, match="block_size"):
         small(block_size=0)
+
+
+# -- one id table per position -------------------------------------------------------------------------------
+def test_position_vocab_gives_each_position_its_own_rows():
+    """Id j read at position p is row p * V + j, and position p is scored by its own rows only."""
+    policy = small(position_vocab=True)
+    ids = torch.randint(50, (3, 8))
+    base = policy.teacher_forced(obs(3), ids)
+    with torch.no_grad():
+        policy.embed.weight[2 * 50 + ids[0, 2]] += 1.0  # id at position 2, as position 2 reads and scores it
+    moved = policy.teacher_forced(obs(3), ids)
+    torch.testing.assert_close(moved[:, :2], base[:, :2])  # positions 0, 1: neither read nor scored there
+    assert not torch.allclose(moved[0, 2], base[0, 2])  # scored at position 2
+    assert not torch.allclose(moved[0, 3:], base[0, 3:])  # read as the input after it
+    with torch.no_grad():  # the same id's row of another position leaves this sequence's position 2 alone
+        policy.embed.weight[5 * 50 + ids[0, 2]] += 1.0
+    torch.testing.assert_close(policy.teacher_forced(obs(3), ids)[:, :5], moved[:, :5])
+    with pytest.raises(ValueError, match="position_vocab needs fixed-length"):
+        small(position_vocab=True, variable_length=True)
 
 
 # -- learned adaptive depth: the stop head ------------------------------------------------------------------

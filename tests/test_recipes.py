@@ -420,6 +420,11 @@ def test_benchmark_bc_quick_end_to_end(bc_quick_run, tmp_path):
     assert table["oat"]["by_k"]["8"]["val_mse"]["n"] == 2 and table["none"]["by_k"]["chunk"]["val_mse"] is None
     assert table["oat"]["by_k"]["8"]["open_loop_mse"]["n"] == 2 and table["none"]["by_k"]["chunk"]["open_loop_mse"]
     assert "| none@wall | chunk |" in printed and docs.with_suffix(".png").exists() and (out / "results.md").exists()
+    paired = summary["paired"]  # the first method's largest k against each other method, paired by seed
+    assert list(paired) == ["oat k=8 - none k=chunk", "oat k=8 - none@wall k=chunk"]
+    for d in paired.values():
+        assert d["seed_ids"] == [0, 1] and d["low"] <= d["mean"] <= d["high"] and len(d["per_seed"]) == 2
+    assert "- oat k=8 - none k=chunk: " in printed
     partial = here("benchmark_bc", "--quick", "--aggregate-only", "--tokenizers", "oat", "oatx", "--seeds",
                   "0", "1", "2", "--out", str(out), "--demos-root", demos)
     summary = json.loads((out / "results.json").read_text())  # runs nothing; oatx has no finished run

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from torchrl_oat.stats import counts_from_eval, mean_interval, success_interval
+from torchrl_oat.stats import counts_from_eval, mean_interval, paired_difference, success_interval
 
 
 def test_success_interval_known_input():
@@ -52,3 +52,27 @@ def test_counts_and_mean_interval():
     assert counts_from_eval({"a": 0.5, "b": 0.25}, 8) == {"a": (2, 4), "b": (1, 4)}
     m = mean_interval([1.0])
     assert m["low"] == m["high"] == 1.0 and m["n"] == 1
+
+
+def test_paired_difference_removes_what_a_seed_does_to_both():
+    """Seeds far apart that move both methods alike: the paired interval is narrow and excludes 0, while the two
+    separate intervals overlap."""
+    a = [{"x": (60, 200)}, {"x": (120, 200)}, {"x": (180, 200)}]
+    b = [{"x": (40, 200)}, {"x": (100, 200)}, {"x": (160, 200)}]
+    d = paired_difference(a, b, samples=4000)
+    assert d["mean"] == pytest.approx(0.1) and d["per_seed"] == pytest.approx([0.1, 0.1, 0.1]) and d["seeds"] == 3
+    assert 0.0 < d["low"] < 0.1 < d["high"] < 0.2
+    sa, sb = success_interval(a), success_interval(b)
+    assert sa["low"] < sb["high"]  # unpaired, the intervals overlap
+    assert paired_difference(a, b, samples=4000) == d  # seeded: reproducible
+    same = paired_difference(a, a, samples=4000)
+    assert same["mean"] == 0.0 and same["low"] < 0.0 < same["high"]  # episodes still resampled
+
+
+def test_paired_difference_bad_inputs_raise():
+    with pytest.raises(ValueError, match="same number of seeds"):
+        paired_difference([{"x": (1, 2)}], [])
+    with pytest.raises(ValueError, match="same tasks"):
+        paired_difference([{"x": (1, 2)}], [{"y": (1, 2)}])
+    with pytest.raises(ValueError, match="successes <= episodes"):
+        paired_difference([{"x": (3, 2)}], [{"x": (1, 2)}])

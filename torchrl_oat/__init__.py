@@ -41,7 +41,7 @@ _EXPORTS = {
     "torchrl_oat.evaluation": ["evaluate_agent"],
     "torchrl_oat.rl_config": ["RLConfig"],
     "torchrl_oat.rl": ["finetune"],
-    "torchrl_oat.stats": ["success_interval", "mean_interval"],
+    "torchrl_oat.stats": ["success_interval", "mean_interval", "paired_difference"],
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 __all__ = sorted(_WHERE)

@@ -52,7 +52,7 @@ def decide_ids(policy: TokenPolicy, obs: torch.Tensor, task: torch.Tensor, unifo
     x = policy.embed.weight[policy.bos].expand(B, min(b, k), d) + policy.pos[: min(b, k)]  # [B, n, d]: the 1st block
     cache = x.new_empty(len(policy.blocks), 2, B, h, k, d // h) if use_cache else None
     weights = [block.step_weights() for block in policy.blocks] if use_cache else None
-    head = policy.embed.weight[: policy.num_outputs]  # gathered once per decision, as the blocks' weights
+    heads = policy.heads()  # gathered once per decision, as the blocks' weights
     for i in range(0, k, b):  # one forward pass per block of n = min(b, k - i) ids at i..i+n-1
         n = min(b, k - i)
         if use_cache:
@@ -62,7 +62,7 @@ def decide_ids(policy: TokenPolicy, obs: torch.Tensor, task: torch.Tensor, unifo
             x = policy.embed(policy.decoder_inputs(ids[:, : i + n].clamp_min(0))) + policy.pos[: i + n]  # [B, i + n, d]
             for j, block in enumerate(policy.blocks):
                 x = block(x, mask=policy.causal[: i + n, : i + n], context_kv=(mk[j], mv[j]))
-        logits = policy.sampling.scale(policy.output_logits(x[:, -n:], head))  # [B, n, V_out]
+        logits = policy.sampling.scale(policy.output_logits(x[:, -n:], heads, i))  # [B, n, V_out]
         support, index = policy.sampling.support(logits)  # [B, n, V']
         if stop is not None and i > 0 and not after_draw:
             rows = stop(i, ids[:, :i], support)
@@ -103,7 +103,7 @@ def decide_ids(policy: TokenPolicy, obs: torch.Tensor, task: torch.Tensor, unifo
                         break
         if use_cache and i + n < k:  # the next block's inputs: this block's ids
             m = min(b, k - i - n)
-            x = policy.embed(tok[:, :m]) + policy.pos[i + n : i + n + m]  # [B, m, d]
+            x = policy.embed(policy.rows(tok[:, :m], i)) + policy.pos[i + n : i + n + m]  # [B, m, d]
     if policy.eos is not None:
         ids = ids.masked_fill(ids == policy.eos, PAD)  # the tokenizer's own end marker
     return ids, logps

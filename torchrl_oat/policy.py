@@ -14,6 +14,8 @@ position embeddings, and are sampled together in one forward pass; ``b = 1`` is 
 Vocabulary: the tokenizer's ``V`` ids, plus an end-of-sequence id ``EOS = V`` for variable-length
 tokenizers (FAST), plus ``BOS``, which is an input only — the head never scores it, so it is never emitted.
 A variable-length sequence ends at ``EOS``; the ids after it are written as the tokenizer's ``PAD`` (-1).
+With ``position_vocab`` (fixed-length ids) each position has its own table of ``V`` rows, read as input and
+scored by the tied head, and ``BOS`` is the last row after them.
 
 Learned adaptive depth (``stop_lengths``): a :class:`~torchrl_oat.stop_head.StopHead` decides, at each allowed
 prefix length, whether to stop there (a stopped row's later ids are ``PAD``); its log-probability is part of the
@@ -118,15 +120,19 @@ class TokenPolicy(TensorDictModuleBase):
         if bad:
             raise ValueError(f"stop_lengths must lie in [1, {num_tokens}) and be multiples of the block size "
                              f"{cfg.block_size}, got {bad}")
+        if cfg.position_vocab and variable_length:
+            raise ValueError("position_vocab needs fixed-length ids: a variable-length sequence has no fixed positions "
+                             "to give each its own table")
         if cfg.stop_lengths and variable_length:
             raise ValueError("a stop head needs fixed-length ids; a variable-length tokenizer ends at its own EOS")
         self.eos = vocab_size if variable_length else None
         self.num_outputs = vocab_size + int(variable_length)  # ids the head scores
-        self.bos = self.num_outputs  # input only
+        self.tables = num_tokens if cfg.position_vocab else 1  # id tables: one per position, or one shared
+        self.bos = self.tables * self.num_outputs  # input only, the last row
         self.sampling = TopKSampling(cfg.temperature, cfg.top_k, self.num_outputs)
         normalizer = obs_normalizer or ActionNormalizer(-torch.ones(obs_dim), torch.ones(obs_dim))
         self.encoder = ObsEncoder(normalizer, num_tasks, obs_horizon, width)
-        self.embed = nn.Embedding(self.num_outputs + 1, width)
+        self.embed = nn.Embedding(self.tables * self.num_outputs + 1, width)
         self.pos = nn.Parameter(torch.randn(num_tokens, width) * 0.02)  # [K, d]
         # the package's transformer block; the memory's cross keys/values come from memory_kv, and the tanh
         # GELU is cheaper at batch 1
@@ -173,14 +179,30 @@ class TokenPolicy(TensorDictModuleBase):
         kv = self.memory_kv(memory).view(B, M, 2, len(self.blocks), h, d // h)
         return kv.permute(2, 3, 0, 4, 1, 5).unbind(0)  # 2 x [L, B, h, To, d/h]
 
-    def output_logits(self, x: torch.Tensor, head: torch.Tensor | None = None) -> torch.Tensor:
-        """Final hidden states ``[B, T, d]`` → raw logits ``[B, T, V_out]`` (tied to the token embedding;
-        ``head``: its first ``V_out`` rows, if sliced already)."""
-        return step_linear(self.norm(x), self.embed.weight[: self.num_outputs] if head is None else head)
+    def heads(self) -> torch.Tensor:
+        """The output head ``[P, V_out, d]``, tied to the token embedding: one table per position (``P = K``) with
+        ``position_vocab``, else ``P = 1`` shared by all."""
+        return self.embed.weight[: self.tables * self.num_outputs].view(self.tables, self.num_outputs, -1)
+
+    def output_logits(self, x: torch.Tensor, heads: torch.Tensor | None = None, start: int = 0) -> torch.Tensor:
+        """Final hidden states ``[B, n, d]`` at positions ``start .. start + n - 1`` → raw logits ``[B, n, V_out]``
+        (``heads``: :meth:`heads`, if gathered already)."""
+        heads = self.heads() if heads is None else heads
+        x = self.norm(x)
+        if heads.shape[0] == 1 or x.shape[-2] == 1:
+            return step_linear(x, heads[min(start, heads.shape[0] - 1)])
+        return torch.einsum("...nd,nvd->...nv", x, heads[start : start + x.shape[-2]])
+
+    def rows(self, ids: torch.Tensor, start: int = 0) -> torch.Tensor:
+        """Ids ``[B, m]`` at positions ``start .. start + m - 1`` → their rows of the token embedding."""
+        if self.tables == 1:
+            return ids
+        return ids + self.num_outputs * torch.arange(start, start + ids.shape[-1], device=ids.device)
 
     def decoder_inputs(self, ids: torch.Tensor) -> torch.Tensor:
-        """Stored ids ``[B, k]`` → decoder inputs ``[BOS x b, t1 .. t_{k-b}]`` ``[B, k]`` (PAD read as EOS)."""
-        ids = torch.where(ids == PAD, self.eos if self.eos is not None else 0, ids)
+        """Stored ids ``[B, k]`` → the embedding rows of the decoder inputs ``[BOS x b, t1 .. t_{k-b}]`` ``[B, k]``
+        (PAD read as EOS)."""
+        ids = self.rows(torch.where(ids == PAD, self.eos if self.eos is not None else 0, ids))
         b = min(self.block_size, ids.shape[1])
         return torch.cat([torch.full_like(ids[:, :b], self.bos), ids[:, : ids.shape[1] - b]], dim=1)
 

@@ -74,6 +74,52 @@ def success_interval(runs: Sequence[Counts], level: float = 0.95, samples: int =
             "seed_std": float(per_seed.std(ddof=1)) if S > 1 else 0.0, "seeds": S, "episodes": int(episodes.sum())}
 
 
+def paired_difference(runs_a: Sequence[Counts], runs_b: Sequence[Counts], level: float = 0.95,
+                      samples: int = 10_000, seed: int = 0) -> dict:
+    """Mean success of A minus B, paired by seed (``runs_a[i]`` and ``runs_b[i]`` share seed ``i``: its demos and
+    evaluation episodes), with a two-level bootstrap interval: the seeds are drawn together for both methods, then
+    each method's episodes per task binomially, as in :func:`success_interval`. Pairing removes what a seed does to
+    both methods alike, so the interval is narrower than the two separate ones suggest when the seeds move them
+    together.
+
+    Returns:
+        ``{"mean", "low", "high", "per_seed", "seeds"}``; ``per_seed``: the differences of the per-seed means.
+
+    Examples:
+        >>> a = [{"x": (30, 50)}, {"x": (20, 50)}]
+        >>> b = [{"x": (25, 50)}, {"x": (15, 50)}]
+        >>> d = paired_difference(a, b)
+        >>> round(d["mean"], 2), [round(v, 2) for v in d["per_seed"]], d["low"] < d["mean"] < d["high"]
+        (0.1, [0.1, 0.1], True)
+    """
+    if len(runs_a) != len(runs_b) or not runs_a:
+        raise ValueError(f"paired_difference needs the same number of seeds for both methods (at least one), "
+                         f"got {len(runs_a)} and {len(runs_b)}")
+    tasks = sorted(runs_a[0])
+    if any(sorted(run) != tasks for run in (*runs_a, *runs_b)):
+        raise ValueError(f"every run must cover the same tasks {tasks}")
+    rng = np.random.default_rng(seed)
+    S = len(runs_a)
+    drawn = rng.integers(0, S, size=(samples, S))  # [N, S]: the same seeds for both methods
+
+    def resampled(runs):
+        wins = np.array([[run[t][0] for t in tasks] for run in runs], dtype=np.int64)  # [S, T]
+        episodes = np.array([[run[t][1] for t in tasks] for run in runs], dtype=np.int64)
+        if (episodes < 1).any() or (wins < 0).any() or (wins > episodes).any():
+            raise ValueError("each task needs 0 <= successes <= episodes and at least one episode")
+        rates = wins / episodes
+        boot = (rng.binomial(episodes[drawn], rates[drawn]) / episodes[drawn]).mean(axis=(1, 2))  # [N]
+        return rates.mean(1), boot
+
+    mean_a, boot_a = resampled(runs_a)
+    mean_b, boot_b = resampled(runs_b)
+    tail = (1.0 - level) / 2.0
+    low, high = np.quantile(boot_a - boot_b, [tail, 1.0 - tail])
+    per_seed = mean_a - mean_b
+    return {"mean": float(per_seed.mean()), "low": float(low), "high": float(high),
+            "per_seed": [float(v) for v in per_seed], "seeds": S}
+
+
 def mean_interval(values: Sequence[float], level: float = 0.95) -> dict:
     """Mean of per-seed ``values`` with the Student-t interval (``low == high == mean`` for one value)."""
     x = np.asarray(values, dtype=np.float64)
@@ -87,4 +133,4 @@ def mean_interval(values: Sequence[float], level: float = 0.95) -> dict:
             "n": int(x.size)}
 
 
-__all__ = ["Counts", "counts_from_eval", "mean_interval", "success_interval"]
+__all__ = ["Counts", "counts_from_eval", "mean_interval", "paired_difference", "success_interval"]
