@@ -36,9 +36,10 @@ class TokenPolicyConfig:
     """``b``: ids predicted per forward pass (BAR); divides ``K``; 1 for variable-length tokenizers."""
     position_vocab: bool = False
     """Each position has its own id table (input embedding and the tied head rows): id ``j`` read or scored at
-    position ``p`` is row ``p * V + j``, so a code's registers need not share one vector per id. An ordered code's
-    registers mean different things (the first picks the chunk's coarse shape, the last a small correction);
-    one shared table makes every id's vector serve all of them. ``K`` times the table; fixed-length ids only."""
+    position ``p`` is row ``p * V + j``. A code's registers mean different things (the first ones may hold the
+    chunk's coarse shape or its first actions, the last ones its details or its end), and one shared table makes
+    every id's vector serve all of them; with ``K`` tables each row learns from ``1 / K`` of the data.
+    Fixed-length ids only."""
     stop_lengths: tuple[int, ...] = ()
     """Learned adaptive depth: the prefix lengths after which the policy may stop (each in ``[1, K)`` and a
     multiple of ``b``; a stop head decides); ``()``: no stop head, every decision writes its ``k`` ids."""

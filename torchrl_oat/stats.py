@@ -54,24 +54,37 @@ def success_interval(runs: Sequence[Counts], level: float = 0.95, samples: int =
     """
     if not runs:
         raise ValueError("success_interval needs at least one run")
-    tasks = sorted(runs[0])
-    if any(sorted(run) != tasks for run in runs):
-        raise ValueError(f"every run must cover the same tasks {tasks}, got {[sorted(r) for r in runs]}")
-    wins = np.array([[run[t][0] for t in tasks] for run in runs], dtype=np.int64)  # [S, T]
-    episodes = np.array([[run[t][1] for t in tasks] for run in runs], dtype=np.int64)
-    if (episodes < 1).any() or (wins < 0).any() or (wins > episodes).any():
-        raise ValueError("each task needs 0 <= successes <= episodes and at least one episode")
-    rates = wins / episodes  # [S, T]
+    rates, episodes = _rates(runs, sorted(runs[0]))
     per_seed = rates.mean(1)  # [S]
     rng = np.random.default_rng(seed)
     S = len(runs)
-    drawn = rng.integers(0, S, size=(samples, S))  # [N, S] seeds drawn with replacement
-    resampled = rng.binomial(episodes[drawn], rates[drawn]) / episodes[drawn]  # [N, S, T]
-    boot = resampled.mean(axis=(1, 2))  # [N]
+    boot = _resampled(rates, episodes, rng.integers(0, S, size=(samples, S)), rng)  # seeds with replacement
+    low, high = _quantiles(boot, level)
+    return {"mean": float(per_seed.mean()), "low": low, "high": high,
+            "seed_std": float(per_seed.std(ddof=1)) if S > 1 else 0.0, "seeds": S, "episodes": int(episodes.sum())}
+
+
+def _rates(runs: Sequence[Counts], tasks: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Checked success rates and episode counts, both ``[S, T]`` (seeds × ``tasks``)."""
+    if any(sorted(run) != tasks for run in runs):
+        raise ValueError(f"every run must cover the same tasks {tasks}, got {[sorted(r) for r in runs]}")
+    wins = np.array([[run[t][0] for t in tasks] for run in runs], dtype=np.int64)
+    episodes = np.array([[run[t][1] for t in tasks] for run in runs], dtype=np.int64)
+    if (episodes < 1).any() or (wins < 0).any() or (wins > episodes).any():
+        raise ValueError("each task needs 0 <= successes <= episodes and at least one episode")
+    return wins / episodes, episodes
+
+
+def _resampled(rates: np.ndarray, episodes: np.ndarray, drawn: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The statistic over bootstrap draws ``[N]``: the seeds ``drawn [N, S]``, then each drawn seed's episodes per
+    task binomially at its rate, averaged over seeds and tasks."""
+    return (rng.binomial(episodes[drawn], rates[drawn]) / episodes[drawn]).mean(axis=(1, 2))
+
+
+def _quantiles(boot: np.ndarray, level: float) -> tuple[float, float]:
     tail = (1.0 - level) / 2.0
     low, high = np.quantile(boot, [tail, 1.0 - tail])
-    return {"mean": float(per_seed.mean()), "low": float(low), "high": float(high),
-            "seed_std": float(per_seed.std(ddof=1)) if S > 1 else 0.0, "seeds": S, "episodes": int(episodes.sum())}
+    return float(low), float(high)
 
 
 def paired_difference(runs_a: Sequence[Counts], runs_b: Sequence[Counts], level: float = 0.95,
@@ -96,28 +109,15 @@ def paired_difference(runs_a: Sequence[Counts], runs_b: Sequence[Counts], level:
         raise ValueError(f"paired_difference needs the same number of seeds for both methods (at least one), "
                          f"got {len(runs_a)} and {len(runs_b)}")
     tasks = sorted(runs_a[0])
-    if any(sorted(run) != tasks for run in (*runs_a, *runs_b)):
-        raise ValueError(f"every run must cover the same tasks {tasks}")
+    (rates_a, episodes_a), (rates_b, episodes_b) = _rates(runs_a, tasks), _rates(runs_b, tasks)
     rng = np.random.default_rng(seed)
     S = len(runs_a)
     drawn = rng.integers(0, S, size=(samples, S))  # [N, S]: the same seeds for both methods
-
-    def resampled(runs):
-        wins = np.array([[run[t][0] for t in tasks] for run in runs], dtype=np.int64)  # [S, T]
-        episodes = np.array([[run[t][1] for t in tasks] for run in runs], dtype=np.int64)
-        if (episodes < 1).any() or (wins < 0).any() or (wins > episodes).any():
-            raise ValueError("each task needs 0 <= successes <= episodes and at least one episode")
-        rates = wins / episodes
-        boot = (rng.binomial(episodes[drawn], rates[drawn]) / episodes[drawn]).mean(axis=(1, 2))  # [N]
-        return rates.mean(1), boot
-
-    mean_a, boot_a = resampled(runs_a)
-    mean_b, boot_b = resampled(runs_b)
-    tail = (1.0 - level) / 2.0
-    low, high = np.quantile(boot_a - boot_b, [tail, 1.0 - tail])
-    per_seed = mean_a - mean_b
-    return {"mean": float(per_seed.mean()), "low": float(low), "high": float(high),
-            "per_seed": [float(v) for v in per_seed], "seeds": S}
+    boot = _resampled(rates_a, episodes_a, drawn, rng) - _resampled(rates_b, episodes_b, drawn, rng)
+    low, high = _quantiles(boot, level)
+    per_seed = rates_a.mean(1) - rates_b.mean(1)
+    return {"mean": float(per_seed.mean()), "low": low, "high": high, "per_seed": [float(v) for v in per_seed],
+            "seeds": S}
 
 
 def mean_interval(values: Sequence[float], level: float = 0.95) -> dict:
