@@ -104,3 +104,20 @@ def test_bad_input_is_refused_by_name():
         open_loop_error(agent, windows().exclude(keys.ACTION_CHUNK_KEY), normalizer=UNITS)
     with pytest.raises(ValueError, match="prefix"):
         open_loop_error(agent, windows(), normalizer=UNITS, prefix=9)
+
+
+def test_position_costs_follow_where_each_id_sits_in_the_chunk():
+    """Bin ids are one (step, dimension) bin each, 4 per step: a wrong id among the first 8 steps' 32 costs only the
+    executed part, a later one only the tail; an untrained policy rarely draws the demo's id."""
+    from torchrl_oat.open_loop import position_costs
+
+    agent = token_agent("bin")
+    w = windows()
+    costs = position_costs(agent, w, normalizer=UNITS, seed=1, batch=5)
+    assert costs["windows"] == 12 and len(costs["agreement"]) == 128
+    executed, tail = torch.tensor(costs["executed_cost"]), torch.tensor(costs["tail_cost"])
+    assert (executed[:32] > 0).any() and (executed[32:] == 0).all() and (tail[:32] == 0).all() and (tail[32:] > 0).any()
+    assert max(costs["agreement"]) < 0.5 and costs == position_costs(agent, w, normalizer=UNITS, seed=1, batch=5)
+    with pytest.raises(ValueError, match="fixed-length ids"):
+        position_costs(ChunkAgent(ChunkPolicy(obs_dim=39, num_tasks=2, horizon=32, action_dim=4), suite="metaworld",
+                                  tasks=TASKS, num_exec=8), w, normalizer=UNITS)

@@ -67,11 +67,7 @@ def open_loop_error(agent, windows: TensorDictBase, *, normalizer: ActionNormali
         (share whose first i + 1 ids all are); and ``windows``.
     """
     agent.check_prefix(prefix)
-    if windows.shape[0] == 0:
-        raise ValueError("open_loop_error needs at least one window")
-    missing = [k for k in (keys.OBS_HISTORY, keys.TASK, keys.ACTION_CHUNK_KEY) if k not in windows.keys(True)]
-    if missing:
-        raise ValueError(f"the windows lack {missing}")
+    _check_windows(windows, "open_loop_error")
     actor, device, steps = agent.actor(prefix, greedy_after=greedy_after), module_device(agent.policy), agent.num_exec
     tok = agent.tokenizer
     tokenize = OATTokenize(tok) if tok is not None else None
@@ -106,4 +102,52 @@ def open_loop_error(agent, windows: TensorDictBase, *, normalizer: ActionNormali
     return {**out, "windows": n}
 
 
-__all__ = ["open_loop_error"]
+def _check_windows(windows: TensorDictBase, what: str) -> None:
+    if windows.shape[0] == 0:
+        raise ValueError(f"{what} needs at least one window")
+    missing = [k for k in (keys.OBS_HISTORY, keys.TASK, keys.ACTION_CHUNK_KEY) if k not in windows.keys(True)]
+    if missing:
+        raise ValueError(f"the windows lack {missing}")
+
+
+def position_costs(agent, windows: TensorDictBase, *, normalizer: ActionNormalizer, seed: int = 0,
+                   batch: int = 1024) -> dict:
+    """What one wrong id costs at each position of a token agent's fixed-length ids, on demo ``windows``.
+
+    Each window's demo chunk is encoded; the id at one position ``p`` is replaced by the policy's draw there
+    (teacher-forced on the demo's ids before ``p``, with sampling's temperature and top-k), and the sequence is
+    decoded and compared with the demo ids' own decoding: the error the policy's mistake at ``p`` alone adds.
+
+    Returns:
+        per position ``[K]``: ``agreement`` (share of windows where the draw is the demo's id), ``executed_cost``
+        and ``tail_cost`` (the error on the first ``num_exec`` steps and on the rest, mean over the windows where
+        the draw differs; 0 where it never does), ``cost`` (the executed error over all windows); and ``windows``.
+    """
+    _check_windows(windows, "position_costs")
+    tok, policy, steps = agent.tokenizer, agent.policy, agent.num_exec
+    if tok is None or tok.variable_length:
+        raise ValueError("position_costs needs a token agent with fixed-length ids")
+    device, generator = module_device(policy), torch.Generator().manual_seed(seed)
+    sums = {name: torch.zeros(tok.num_tokens, dtype=torch.float64) for name in
+            ("agreement", "executed", "tail", "wrong")}
+    with torch.inference_mode():
+        for part in windows.split(batch):
+            demo_ids = tok.encode(part.get(keys.ACTION_CHUNK_KEY).to(module_device(tok))).cpu()  # [b, K]
+            floor = normalizer.normalize(tok.decode(demo_ids.to(module_device(tok))).float().cpu())  # [b, H, D]
+            probs = policy.logits(part.select(keys.OBS_HISTORY, keys.TASK).to(device),
+                                  demo_ids.to(device)).float().softmax(-1).cpu()  # [b, K, V]
+            for p in range(tok.num_tokens):
+                ids = demo_ids.clone()
+                ids[:, p] = torch.multinomial(probs[:, p], 1, generator=generator)[:, 0]
+                wrong = ids[:, p] != demo_ids[:, p]
+                err = (normalizer.normalize(tok.decode(ids.to(module_device(tok))).float().cpu()) - floor) ** 2
+                sums["agreement"][p] += (~wrong).sum()
+                sums["wrong"][p] += wrong.sum()
+                sums["executed"][p] += err[:, :steps].mean((1, 2))[wrong].double().sum()
+                sums["tail"][p] += err[:, steps:].mean((1, 2))[wrong].double().sum() if steps < err.shape[1] else 0.0
+    n, wrong = windows.shape[0], sums["wrong"].clamp_min(1)
+    return {"agreement": (sums["agreement"] / n).tolist(), "executed_cost": (sums["executed"] / wrong).tolist(),
+            "tail_cost": (sums["tail"] / wrong).tolist(), "cost": (sums["executed"] / n).tolist(), "windows": n}
+
+
+__all__ = ["open_loop_error", "position_costs"]
