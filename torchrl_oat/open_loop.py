@@ -6,7 +6,8 @@ it would in an env (the given prefix, sampling under TorchRL's exploration type)
 with the chunk the expert executed next. For a :class:`~torchrl_oat.agent.TokenAgent` the error splits into
 what the code loses (the tokenizer's reconstruction of the demo chunk from its own first ``k`` ids: the floor
 any policy of these ids meets) and what the policy's choice of ids adds, and the ids are compared position by
-position with the demo's.
+position with the demo's. :func:`position_costs` prices each position alone: the error one wrong id there adds
+to the demo ids' own decoding.
 
 All errors are mean squared errors in normalised action units (each dimension's train range mapped to
 [-1, 1]), over the first ``num_exec`` steps (``executed_*``: what the env runs) or the whole chunk.
@@ -127,26 +128,25 @@ def position_costs(agent, windows: TensorDictBase, *, normalizer: ActionNormaliz
     tok, policy, steps = agent.tokenizer, agent.policy, agent.num_exec
     if tok is None or tok.variable_length:
         raise ValueError("position_costs needs a token agent with fixed-length ids")
-    device, generator = module_device(policy), torch.Generator().manual_seed(seed)
-    sums = {name: torch.zeros(tok.num_tokens, dtype=torch.float64) for name in
-            ("agreement", "executed", "tail", "wrong")}
+    device, tok_device = module_device(policy), module_device(tok)
+    generator = torch.Generator().manual_seed(seed)
+    sums = {name: torch.zeros(tok.num_tokens, dtype=torch.float64) for name in ("executed", "tail", "wrong")}
     with torch.inference_mode():
         for part in windows.split(batch):
-            demo_ids = tok.encode(part.get(keys.ACTION_CHUNK_KEY).to(module_device(tok))).cpu()  # [b, K]
-            floor = normalizer.normalize(tok.decode(demo_ids.to(module_device(tok))).float().cpu())  # [b, H, D]
+            demo_ids = tok.encode(part.get(keys.ACTION_CHUNK_KEY).to(tok_device)).cpu()  # [b, K]
+            floor = normalizer.normalize(tok.decode(demo_ids.to(tok_device)).float().cpu())  # [b, H, D]
             probs = policy.logits(part.select(keys.OBS_HISTORY, keys.TASK).to(device),
                                   demo_ids.to(device)).float().softmax(-1).cpu()  # [b, K, V]
             for p in range(tok.num_tokens):
                 ids = demo_ids.clone()
                 ids[:, p] = torch.multinomial(probs[:, p], 1, generator=generator)[:, 0]
                 wrong = ids[:, p] != demo_ids[:, p]
-                err = (normalizer.normalize(tok.decode(ids.to(module_device(tok))).float().cpu()) - floor) ** 2
-                sums["agreement"][p] += (~wrong).sum()
+                err = (normalizer.normalize(tok.decode(ids.to(tok_device)).float().cpu()) - floor) ** 2
                 sums["wrong"][p] += wrong.sum()
                 sums["executed"][p] += err[:, :steps].mean((1, 2))[wrong].double().sum()
                 sums["tail"][p] += err[:, steps:].mean((1, 2))[wrong].double().sum() if steps < err.shape[1] else 0.0
     n, wrong = windows.shape[0], sums["wrong"].clamp_min(1)
-    return {"agreement": (sums["agreement"] / n).tolist(), "executed_cost": (sums["executed"] / wrong).tolist(),
+    return {"agreement": (1.0 - sums["wrong"] / n).tolist(), "executed_cost": (sums["executed"] / wrong).tolist(),
             "tail_cost": (sums["tail"] / wrong).tolist(), "cost": (sums["executed"] / n).tolist(), "windows": n}
 
 
