@@ -14,7 +14,8 @@ from torchrl.envs.utils import ExplorationType
 
 from torchrl_oat import keys
 from torchrl_oat.agent import TokenAgent
-from torchrl_oat.collectors import make_collector
+from torchrl_oat.collectors import batched_env, make_collector
+from torchrl_oat.envs import make_env
 from torchrl_oat.evaluation import evaluate_agent
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.objectives import TOKEN_LOG_PROB_KEY
@@ -152,13 +153,35 @@ def test_a_sampled_evaluation_on_workers_depends_on_its_seed_not_on_the_caller(a
     state the calling process is in, and the caller's generator is left alone."""
     kwargs = dict(episodes_per_task=2, num_envs=4, max_steps=24, progress=False, collector="multiproc", workers=2)
     torch.manual_seed(1)
+    unmoved = torch.rand(3)
+    torch.manual_seed(1)
     a = evaluate_agent(agent, **kwargs)
-    after = torch.rand(3)
+    assert torch.equal(torch.rand(3), unmoved), "the caller's generator continues as if nothing ran"
     torch.manual_seed(2)
     b = evaluate_agent(agent, **kwargs)
     assert a["return_by_task"] == b["return_by_task"]
     assert (a["sampling_seed"], a["collector"], a["workers"]) == (b["sampling_seed"], "multiproc", 2)
-    torch.manual_seed(1)
-    evaluate_agent(agent, **kwargs)
-    assert torch.equal(torch.rand(3), after), "the caller's generator continues as if nothing ran"
+
+
+built = []
+
+
+def counted_env(task: str):
+    built.append(task)
+    return make_env("metaworld", task, tasks=TASKS, max_steps=4)
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_a_batched_env_builds_each_env_once_and_reads_the_specs_from_one_more(parallel):
+    """TorchRL builds one more env in this process for the specs (not one more per env); each env is its own
+    factory's, in order."""
+    built.clear()
+    env = batched_env([partial(counted_env, task) for task in TASKS for _ in range(2)], parallel=parallel)
+    try:
+        td = env.reset()
+        assert td[keys.TASK].argmax(-1).tolist() == [0, 0, 1, 1]
+        assert env.rollout(3, break_when_any_done=False).shape == (4, 3)
+    finally:
+        env.close()
+    assert built == (["coffee-pull"] if parallel else ["coffee-pull"] + [t for t in TASKS for _ in range(2)])
 

@@ -59,12 +59,27 @@ def split_envs(factories: Sequence, workers: int, group: int = 1) -> list[list]:
     return [list(factories[i : i + size]) for i in range(0, len(factories), size)]
 
 
+def _build(factory: Callable[[], EnvBase]) -> EnvBase:
+    return factory()
+
+
+def batched_env(factories: Sequence[Callable[[], EnvBase]], parallel: bool = True) -> EnvBase:
+    """The envs of ``factories`` stepped together: a ``ParallelEnv`` (one forked process per env) or a
+    ``SerialEnv``. Their specs must agree, as the envs of one task set do (observations padded to the set's
+    size): TorchRL then reads the specs from the first env alone, where a list of distinct constructors has it
+    build every env once more in this process only to read them."""
+    kwargs = [{"factory": factory} for factory in factories]
+    if parallel:
+        return ParallelEnv(len(kwargs), _build, create_env_kwargs=kwargs, mp_start_method="fork")
+    return SerialEnv(len(kwargs), _build, create_env_kwargs=kwargs)
+
+
 def serial_env(factories: Sequence[Callable[[], EnvBase]], seed: int | None = None) -> EnvBase:
     """One worker's envs, stepped in its own process; built there, so ``seed`` (if given) seeds the torch
     generator its policy copy samples from."""
     if seed is not None:
         torch.manual_seed(seed)
-    return SerialEnv(len(factories), list(factories))
+    return batched_env(factories, parallel=False)
 
 
 def pad_frames(batch: TensorDictBase, length: int) -> TensorDictBase:
@@ -146,8 +161,7 @@ def make_collector(
         raise ValueError(f"collector must be one of {', '.join(COLLECTORS)}, got {collector!r}")
     common = {"total_frames": -1, "exploration_type": exploration, "env_device": "cpu", "storing_device": "cpu"}
     if collector == "local":
-        env = (ParallelEnv(len(factories), list(factories), mp_start_method="fork") if parallel
-               else SerialEnv(len(factories), list(factories)))
+        env = batched_env(factories, parallel)
         return Collector(env, policy, frames_per_batch=len(factories), trajs_per_batch=trajs_per_batch,
                          traj_format="cat", auto_register_policy_transforms=False, policy_device=device, **common)
     shares = split_envs(factories, workers, group)
@@ -182,5 +196,5 @@ def make_collector(
     return Unpadded(ray_collector)
 
 
-__all__ = ["COLLECTORS", "VALID_KEY", "PaddedCollector", "Unpadded", "make_collector", "pad_frames", "serial_env",
-           "split_envs"]
+__all__ = ["COLLECTORS", "VALID_KEY", "PaddedCollector", "Unpadded", "batched_env", "make_collector", "pad_frames",
+           "serial_env", "split_envs"]

@@ -40,12 +40,12 @@ from functools import partial
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.envs import CatFrames, EnvBase, ParallelEnv, SerialEnv, StepCounter, Transform, UnsqueezeTransform
+from torchrl.envs import CatFrames, EnvBase, StepCounter, Transform, UnsqueezeTransform
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from torchrl_oat import keys
-from torchrl_oat.collectors import make_collector
+from torchrl_oat.collectors import batched_env, make_collector
 from torchrl_oat.device import OnDevice, module_device
 from torchrl_oat.envs import DEFAULT_MAX_STEPS, episode_seed, make_env, resolve_tasks
 from torchrl_oat.top_k import SAMPLER
@@ -192,8 +192,7 @@ def _evaluate_waves(agent, policy, task_list, factories, *, per_wave, episodes_p
     ``ParallelEnv`` (or ``SerialEnv``) with ``policy`` acting in this process, its ids sampled from a generator
     seeded by ``seed`` (the caller's random state is restored afterwards)."""
     task_set = agent.tasks
-    env = (ParallelEnv(len(factories), factories, mp_start_method="fork") if parallel
-           else SerialEnv(len(factories), factories))
+    env = batched_env(factories, parallel)
     device = module_device(policy)
     if device.type != "cpu":
         policy = OnDevice(policy)  # observations go to the policy's device, its outputs come back

@@ -111,20 +111,7 @@ class TokenPolicy(TensorDictModuleBase):
         self.out_keys = [keys.ACTION_TOKENS_KEY, TOKEN_LOG_PROB_KEY, LOG_PROB_KEY]
         self.num_tokens, self.obs_horizon = num_tokens, obs_horizon
         self.block_size = cfg.block_size
-        if num_tokens % cfg.block_size:
-            raise ValueError(f"block_size {cfg.block_size} does not divide num_tokens {num_tokens}")
-        if variable_length and cfg.block_size > 1:
-            raise ValueError("block-wise decoding (block_size > 1) needs a fixed-length tokenizer: a variable-length "
-                             "sequence ends at an EOS the ids after it would not see")
-        bad = [i for i in cfg.stop_lengths if not 1 <= i < num_tokens or i % cfg.block_size]
-        if bad:
-            raise ValueError(f"stop_lengths must lie in [1, {num_tokens}) and be multiples of the block size "
-                             f"{cfg.block_size}, got {bad}")
-        if cfg.position_vocab and variable_length:
-            raise ValueError("position_vocab needs fixed-length ids: a variable-length sequence has no fixed positions "
-                             "to give each its own table")
-        if cfg.stop_lengths and variable_length:
-            raise ValueError("a stop head needs fixed-length ids; a variable-length tokenizer ends at its own EOS")
+        cfg.check(num_tokens, variable_length)
         self.eos = vocab_size if variable_length else None
         self.num_outputs = vocab_size + int(variable_length)  # ids the head scores
         self.tables = num_tokens if cfg.position_vocab else 1  # id tables: one per position, or one shared

@@ -7,6 +7,10 @@ Examples:
     Traceback (most recent call last):
     ...
     ValueError: width 100 is not divisible by 3 heads
+    >>> TokenPolicyConfig(block_size=3).check(num_tokens=8, variable_length=False)
+    Traceback (most recent call last):
+    ...
+    ValueError: block_size 3 does not divide num_tokens 8
 """
 
 from __future__ import annotations
@@ -57,3 +61,21 @@ class TokenPolicyConfig:
             raise ValueError(f"temperature must be > 0, got {self.temperature}")
         if self.width % self.heads:
             raise ValueError(f"width {self.width} is not divisible by {self.heads} heads")
+
+    def check(self, num_tokens: int, variable_length: bool) -> None:
+        """Refuse what these fields cannot do for a tokenizer of ``K = num_tokens`` ids per chunk (variable-length
+        or not), naming the field."""
+        if num_tokens % self.block_size:
+            raise ValueError(f"block_size {self.block_size} does not divide num_tokens {num_tokens}")
+        if variable_length and self.block_size > 1:
+            raise ValueError("block-wise decoding (block_size > 1) needs a fixed-length tokenizer: a variable-length "
+                             "sequence ends at an EOS the ids after it would not see")
+        bad = [i for i in self.stop_lengths if not 1 <= i < num_tokens or i % self.block_size]
+        if bad:
+            raise ValueError(f"stop_lengths must lie in [1, {num_tokens}) and be multiples of the block size "
+                             f"{self.block_size}, got {bad}")
+        if self.position_vocab and variable_length:
+            raise ValueError("position_vocab needs fixed-length ids: a variable-length sequence has no fixed positions "
+                             "to give each its own table")
+        if self.stop_lengths and variable_length:
+            raise ValueError("a stop head needs fixed-length ids; a variable-length tokenizer ends at its own EOS")

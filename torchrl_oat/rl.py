@@ -59,7 +59,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 from torchrl.data import LazyTensorStorage, SamplerWithoutReplacement, TensorDictReplayBuffer
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+from torchrl.envs import EnvBase
 from torchrl.objectives import ValueEstimators
 from torchrl.objectives.llm import MCAdvantage
 from tqdm.auto import tqdm
@@ -67,7 +67,7 @@ from tqdm.auto import tqdm
 from torchrl_oat import keys
 from torchrl_oat.agent import TokenAgent
 from torchrl_oat.checkpoint import read_payload, write_atomic
-from torchrl_oat.collectors import make_collector
+from torchrl_oat.collectors import batched_env, make_collector
 from torchrl_oat.critic import make_critic
 from torchrl_oat.device import module_device
 from torchrl_oat.envs import DEFAULT_MAX_STEPS, episode_seed, resolve_tasks
@@ -99,10 +99,7 @@ def rollout_factories(agent: TokenAgent, tasks: Sequence[str], cfg: RLConfig, *,
 def rollout_env(agent: TokenAgent, tasks: Sequence[str], cfg: RLConfig, *, seed: int = 0, start: int = 0) -> EnvBase:
     """The batched training env of :func:`rollout_factories` (``ParallelEnv``, or ``SerialEnv`` if not
     ``cfg.parallel``), as the ``local`` collector steps it."""
-    factories = rollout_factories(agent, tasks, cfg, seed=seed, start=start)
-    if cfg.parallel:
-        return ParallelEnv(len(factories), factories, mp_start_method="fork")
-    return SerialEnv(len(factories), factories)
+    return batched_env(rollout_factories(agent, tasks, cfg, seed=seed, start=start), cfg.parallel)
 
 
 def group_size(cfg: RLConfig) -> int:
