@@ -67,7 +67,16 @@ def batched_env(factories: Sequence[Callable[[], EnvBase]], parallel: bool = Tru
     """The envs of ``factories`` stepped together: a ``ParallelEnv`` (one forked process per env) or a
     ``SerialEnv``. Their specs must agree, as the envs of one task set do (observations padded to the set's
     size): TorchRL then reads the specs from the first env alone, where a list of distinct constructors has it
-    build every env once more in this process only to read them."""
+    build every env once more in this process only to read them.
+
+    Examples:
+        >>> from torchrl_oat.envs import make_env
+        >>> tasks = ["coffee-pull", "box-close"]
+        >>> env = batched_env([partial(make_env, "metaworld", t, tasks=tasks) for t in tasks], parallel=False)
+        >>> env.reset()["task"].argmax(-1).tolist()
+        [0, 1]
+        >>> env.close()
+    """
     kwargs = [{"factory": factory} for factory in factories]
     if parallel:
         return ParallelEnv(len(kwargs), _build, create_env_kwargs=kwargs, mp_start_method="fork")
