@@ -77,7 +77,7 @@ class Args:
     docs: str | None = None
     """Also write the aggregate as ``<docs>.{md,json}`` and ``<docs>_frontier.png``."""
     quick: bool = False
-    """Smoke run: 2 episodes per task, one threshold per rule, 4 latency observations."""
+    """Smoke run: 2 episodes per task, one threshold per rule, 4 latency observations timed in one round."""
 
 
 def configs(args: Args, num_tokens: int) -> dict[str, int | DepthRule]:
@@ -177,7 +177,7 @@ def evaluate_run(args: Args, path: str, out: Path, learned: str | None = None) -
         torch.set_num_threads(1)
         obs = visited_observations(agent, args.latency_obs, seed)
         latency |= {name: {str(k): ms for k, ms in by_k.items()}
-                    for name, by_k in latency_by_depth(missing, obs).items()}
+                    for name, by_k in latency_by_depth(missing, obs, rounds=1 if args.quick else 3).items()}
         torch.set_num_threads(threads)
         report.write_json(latency_file, latency)
     return {"evaluations": results, "latency_by_depth": latency, "num_tokens": agent.num_tokens}

@@ -105,7 +105,8 @@ class Args:
     resume: bool = False
     """Continue a killed fine-tuning from its checkpoint (else an existing checkpoint is overwritten)."""
     quick: bool = False
-    """A ~1-minute smoke run (2 iterations of 4 trajectories, 1 evaluation episode); numbers not meaningful."""
+    """A ~1-minute smoke run (2 iterations of 4 trajectories, 1 evaluation episode, no env processes);
+    numbers not meaningful."""
 
 
 def main(args: Args) -> dict:
@@ -137,6 +138,7 @@ def main(args: Args) -> dict:
         args.iterations, args.group_size, args.num_envs, args.trajs_per_iter = 2, 2, 2, 4
         args.eval_episodes = args.curve_episodes = 1
     options = {f.name: getattr(args, f.name) for f in fields(RLConfig) if hasattr(args, f.name)}
+    options["parallel"] = not args.quick  # quick: no env processes (as bc_oat.py --quick)
     try:
         cfg = RLConfig(**options, max_seconds=60 * args.minutes)
     except ValueError as err:
@@ -157,8 +159,8 @@ def main(args: Args) -> dict:
             return json.loads(path.read_text())
         current = TokenAgent(tok, policy, suite=agent.suite, tasks=task_set, num_exec=agent.num_exec)
         result = evaluate_agent(current, tasks, prefix=k, episodes_per_task=episodes, num_envs=eval_envs,
-                                max_steps=cfg.max_steps, seed=eval_seed, collector=args.collector, workers=args.workers,
-                                ray_address=args.ray_address)
+                                max_steps=cfg.max_steps, seed=eval_seed, parallel=cfg.parallel,
+                                collector=args.collector, workers=args.workers, ray_address=args.ray_address)
         if name in ("before", "after"):
             report.write_json(path, result)
         return result

@@ -163,3 +163,32 @@ def test_dm_control_task_set_pads_observation_and_action():
     td = env.rollout(5)
     assert td["observation"].shape == (5, 6) and td["action"].shape == (5, 2)
     assert (td["observation"][:, 5:] == 0).all() and td["task"][0].tolist() == [0.0, 0.0, 1.0]
+
+
+
+def test_metaworld_envs_copy_one_compiled_model_per_file_each_their_own():
+    """A MetaWorld env built from the process's compiled model is, byte for byte, the env a fresh compile gives
+    (even after an earlier env changed its own model); each file is compiled once; the compiler is put back."""
+    import os
+
+    import gymnasium as gym
+    import mujoco
+    import numpy as np
+
+    from torchrl_oat.envs import metaworld as mw
+
+    def saved(model):
+        buffer = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
+        mujoco.mj_saveModel(model, None, buffer)
+        return buffer
+
+    compiler = mujoco.MjModel.__dict__["from_xml_path"]
+    first = mw.MetaWorldBackend("coffee-pull-v3").env.unwrapped
+    first.model.body_pos[:] += 1.0  # an env moving its own bodies
+    second = mw.MetaWorldBackend("coffee-pull-v3").env.unwrapped
+    fresh = gym.make("Meta-World/goal_observable", env_name="coffee-pull-v3", seed=0,
+                     disable_env_checker=True).unwrapped  # not through the backend: compiled from the file
+    assert np.array_equal(saved(second.model), saved(fresh.model))
+    assert not np.array_equal(saved(first.model), saved(second.model))
+    assert [path for path, _ in mw._COMPILED].count(os.path.realpath(fresh.fullpath)) == 1
+    assert mujoco.MjModel.__dict__["from_xml_path"] is compiler

@@ -1,12 +1,16 @@
-"""Each recipe end to end on tiny budgets: once as a subprocess (its command line as a user types it), and its
-further runs (reruns that resume, other flags) in this process, where they skip the ~8 s of imports a fresh
-interpreter pays."""
+"""Each recipe end to end on tiny budgets: once as its command line (``cli``: the script run as ``__main__`` with
+its flags in ``sys.argv``, its ``if __name__ == "__main__"`` block included), and its further runs (reruns that
+resume, other flags) through its ``main`` (``here``). Both run in this process, where they skip the ~6 s of
+imports a fresh interpreter pays; the main job, ``bc_oat.py``, also runs as a subprocess, exactly as ``make bc``
+runs it (``run``)."""
 
 import contextlib
 import importlib.util
 import io
 import json
+import logging
 import os
+import runpy
 import shutil
 import subprocess
 import sys
@@ -23,6 +27,30 @@ def run(*args, timeout=600):
                           env=env)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc.stdout
+
+
+def cli(script: str, *flags: str) -> str:
+    """``python <script> <flags>`` in this process: the script runs as ``__main__`` with ``sys.argv`` set, so its
+    command-line block and tyro's parsing run as a user's command does; returns what it printed. Torch's thread
+    count and global generator, and the logging configuration, are restored after it (recipes set them)."""
+    import torch
+
+    root, argv = logging.getLogger(), sys.argv
+    handlers, level, torchrl = root.handlers[:], root.level, logging.getLogger("torchrl").level
+    threads, rng = torch.get_num_threads(), torch.random.get_rng_state()
+    printed = io.StringIO()
+    try:
+        sys.argv = [script, *flags]
+        with contextlib.redirect_stdout(printed):
+            runpy.run_path(str(ROOT / script), run_name="__main__")
+    finally:
+        sys.argv = argv
+        root.handlers[:] = handlers
+        root.setLevel(level)
+        logging.getLogger("torchrl").setLevel(torchrl)
+        torch.set_num_threads(threads)
+        torch.random.set_rng_state(rng)
+    return printed.getvalue()
 
 
 def recipe(name: str):
@@ -65,7 +93,7 @@ def refusal(name: str, *flags: str) -> str:
 
 
 def test_generate_demos_recipe(tmp_path):
-    out = run("recipes/generate_demos.py", "--suite", "metaworld", "--tasks", "coffee-pull", "--episodes", "2",
+    out = cli("recipes/generate_demos.py", "--suite", "metaworld", "--tasks", "coffee-pull", "--episodes", "2",
               "--out", str(tmp_path / "d"))
     assert "| coffee-pull-v3 | 1.000 | 2 | 2 |" in out and "steps/s" in out
     assert json.loads((tmp_path / "d" / "meta.json").read_text())["episodes_kept"] == {"coffee-pull-v3": 2}
@@ -78,7 +106,7 @@ def tokenizer_files(mw_demos_dir, tmp_path_factory):
     for kind in ("oat", "oatx", "quest", "faster", "bin", "fast"):
         path = out / f"{kind}.pt"
         flags = ("--tokenizer", kind, "--demos", str(mw_demos_dir), "--out", str(path), "--quick")
-        printed = run("recipes/train_tokenizer.py", *flags) if kind == "oat" else here("train_tokenizer", *flags)
+        printed = cli("recipes/train_tokenizer.py", *flags) if kind == "oat" else here("train_tokenizer", *flags)
         assert f"{kind}: K=" in printed and "validation MSE by prefix: k=" in printed and path.exists()
         assert "on the first 16 actions: k=" in printed
         summary = json.loads(path.with_suffix(".json").read_text())  # what was printed, kept beside the file
@@ -116,7 +144,7 @@ def test_train_tokenizer_resume(mw_demos_dir, tmp_path):
 
 def test_benchmark_tokenizers_recipe(mw_demos_dir, tokenizer_files, tmp_path):
     out = tmp_path / "bench.json"
-    printed = run("recipes/benchmark_tokenizers.py", "--demos", str(mw_demos_dir), "--tokenizers",
+    printed = cli("recipes/benchmark_tokenizers.py", "--demos", str(mw_demos_dir), "--tokenizers",
                   *map(str, tokenizer_files), "--out", str(out), "--samples", "200", "--speed-seconds", "0.05",
                   "--train-steps", "1")
     assert "| oat |" in printed and "| fast |" in printed
@@ -212,7 +240,7 @@ def test_agent_file_alone_rebuilds_the_recipes_env_and_evaluation(bc_quick_run):
 def test_rl_finetune_quick(bc_quick_run, tmp_path):
     run_dir, _ = bc_quick_run
     out = tmp_path / "rl"
-    stdout = run("recipes/rl_finetune.py", "--checkpoint", str(run_dir), "--quick", "--out", str(out))
+    stdout = cli("recipes/rl_finetune.py", "--checkpoint", str(run_dir), "--quick", "--out", str(out))
     results = json.loads((out / "results.json").read_text())
     assert 0 <= results["success_before"] <= 1 and 0 <= results["success_after"] <= 1
     assert set(results["success_after_by_task"]) == set(results["success_before_by_task"])
@@ -234,14 +262,18 @@ def test_rl_finetune_quick(bc_quick_run, tmp_path):
 def test_the_scaling_benchmark_quick(bc_quick_run, tmp_path):
     run_dir, _ = bc_quick_run
     out = tmp_path / "scaling"
-    printed = run("recipes/benchmark_scaling.py", "--agent", str(run_dir), "--quick", "--parts", "collect", "update",
-                  "eval", "--engines", "multiproc", "--out", str(out))
+    # collection on worker processes; the evaluation on the local engine (test_collectors runs the same fixed
+    # episodes on workers), which forks its env processes instead of starting interpreters
+    printed = cli("recipes/benchmark_scaling.py", "--agent", str(run_dir), "--quick", "--parts", "collect",
+                  "--engines", "multiproc", "--out", str(out))
     collect = json.loads((out / "collect.json").read_text())
     assert [(r["engine"], r["workers"]) for r in collect] == [("multiproc", 2)]
     assert collect[0]["steps_per_s"] > 0 and "| multiproc | 2 |" in printed
+    printed = here("benchmark_scaling", "--agent", str(run_dir), "--quick", "--parts", "update", "eval",
+                   "--engines", "local", "--out", str(out))
     assert json.loads((out / "update.json").read_text())["updates"] >= 1
     (evaluation,) = json.loads((out / "eval.json").read_text())  # each prefix in turn, as bc_oat evaluates them
-    assert list(evaluation["by_prefix"]) == ["1", "8"] and (out / "eval" / "multiproc-2.json").exists()
+    assert list(evaluation["by_prefix"]) == ["1", "8"] and (out / "eval" / "local-4.json").exists()
     assert evaluation["seconds"] == pytest.approx(sum(p["seconds"] for p in evaluation["by_prefix"].values()))
     assert "wall s, k = 1 / 8" in printed
 
@@ -265,7 +297,7 @@ def test_bc_oat_quick_continuous_baseline(tmp_path):
 
 def test_bc_oat_quick_on_robosuite_stack(tmp_path):
     out = tmp_path / "stack"
-    run("recipes/bc_oat.py", "--quick", "--suite", "robosuite", "--tasks", "stack", "--out", str(out),
+    cli("recipes/bc_oat.py", "--quick", "--suite", "robosuite", "--tasks", "stack", "--out", str(out),
         "--demos-dir", str(tmp_path / "d"), "--prefixes", "8", "--num-envs", "1")
     results = json.loads((out / "results.json").read_text())
     assert list(results["success_by_prefix_by_task"]["8"]) == ["stack"] and results["expert_success"]["stack"] > 0
@@ -273,7 +305,7 @@ def test_bc_oat_quick_on_robosuite_stack(tmp_path):
 
 def test_bc_oat_quick_on_dm_control(tmp_path):
     out = tmp_path / "dmc"
-    run("recipes/bc_oat.py", "--quick", "--suite", "dm_control", "--tasks", "scripted", "--out", str(out),
+    cli("recipes/bc_oat.py", "--quick", "--suite", "dm_control", "--tasks", "scripted", "--out", str(out),
         "--demos-dir", str(tmp_path / "d"), "--prefixes", "2", "8")
     results = json.loads((out / "results.json").read_text())
     assert set(results["success_by_prefix_by_task"]["8"]) == {"point_mass-easy", "reacher-easy", "cartpole-balance"}
@@ -314,7 +346,7 @@ def test_bc_oat_refuses_in_a_subprocess_too(tmp_path):
 
 def test_benchmark_oat_budget_recipe(mw_demos_dir, tmp_path):
     out = tmp_path / "budget.json"
-    run("recipes/benchmark_oat_budget.py", "--demos", str(mw_demos_dir), "--budget", "0.01", "--eval-every", "12",
+    cli("recipes/benchmark_oat_budget.py", "--demos", str(mw_demos_dir), "--budget", "0.01", "--eval-every", "12",
         "--out", str(out))
     from torchrl_oat.tokenizer_training import TRAIN_DEFAULTS
 
@@ -328,7 +360,7 @@ def test_benchmark_oat_budget_recipe(mw_demos_dir, tmp_path):
 def test_benchmark_latency_recipe(tmp_path):
     out = tmp_path / "latency.json"
     # --compiled with no block size: compiling the default-size models takes minutes (test_compiled covers it)
-    stdout = run("recipes/benchmark_latency.py", "--rounds", "1", "--repeats", "2", "--batches", "1", "2",
+    stdout = cli("recipes/benchmark_latency.py", "--rounds", "1", "--repeats", "2", "--batches", "1", "2",
                  "--compiled", "--out", str(out))
     results = json.loads(out.read_text())
     assert set(results["latency_ms"]) == {"batch1", "batch2"}
@@ -345,7 +377,7 @@ def test_benchmark_precision_recipe(tmp_path):
     from torchrl_oat.device import native_bf16
 
     out = tmp_path / "precision.json"
-    stdout = run("recipes/benchmark_precision.py", "--quick", "--kinds", "oat", "--out", str(out))
+    stdout = cli("recipes/benchmark_precision.py", "--quick", "--kinds", "oat", "--out", str(out))
     results = json.loads(out.read_text())
     assert results["native_bf16"] is native_bf16(torch.device("cpu")) is results["machine"]["native_bf16"]
     if Path("/proc/cpuinfo").exists():  # Linux: the generation behind a shared model name
@@ -362,7 +394,7 @@ def test_benchmark_oat_objectives_recipe(tmp_path):
              "--demos-root", str(tmp_path / "demos"), "--out", str(out),
              "--variants", "reference", "default", "f1:nested_loss=full+one,lr=1e-3,batch_size=16", "x:kind=oatx",
              "fa:kind=faster,dim_groups=((0,1,2),(3,))"]
-    printed = run("recipes/benchmark_oat_objectives.py", *flags)
+    printed = cli("recipes/benchmark_oat_objectives.py", *flags)
     summary = json.loads((out / "results.json").read_text())
     rows = {r["variant"]: r for r in summary["rows"]}
     assert list(rows) == ["reference", "default", "f1", "x", "fa"] and all(r["seeds"] == [0, 1] for r in rows.values())
@@ -395,7 +427,7 @@ def test_benchmark_bc_quick_end_to_end(bc_quick_run, tmp_path):
     common = ("recipes/benchmark_bc.py", "--quick", "--tokenizers", "none@wall", "--out", str(out),
               "--demos-root", demos)
     shutil.copytree(bc_quick_run[0], out / "oat-seed0")  # bc_oat --quick, seed 0: the run the benchmark makes
-    printed = run(*common, "--seeds", "0")
+    printed = cli(*common, "--seeds", "0")
     assert "== oat seed 0: done" in printed and "== none seed 0:" in printed
     oat, plain, wall = (json.loads((out / f"{m}-seed0" / "results.json").read_text())
                         for m in ("oat", "none", "none-wall"))
@@ -452,7 +484,7 @@ def test_benchmark_depth_quick(bc_quick_run, tmp_path):
     """Fixed prefixes and both depth rules on the same episodes; the table, the frontier and a resumed rerun."""
     run_dir, _ = bc_quick_run
     out = tmp_path / "depth"
-    printed = run("recipes/benchmark_depth.py", "--quick", "--runs", str(run_dir), "--out", str(out))
+    printed = cli("recipes/benchmark_depth.py", "--quick", "--runs", str(run_dir), "--out", str(out))
     table = json.loads((out / "results.json").read_text())
     assert set(table["configs"]) == {"k1", "k2", "k4", "k8", "confidence0.9", "uncertain0.5", "drawn-confidence0.9",
                                      "drawn-uncertain0.5", "refinement0.2"}
@@ -533,7 +565,7 @@ def test_export_import_then_train_on_imported_demos(tmp_path):
 
     here("generate_demos", "--suite", "dm_control", "--tasks", "point_mass-easy", "--episodes", "2",
          "--out", str(tmp_path / "gen"), "--export", "robomimic")
-    printed = run("recipes/import_demos.py", "--in", str(tmp_path / "gen.hdf5"), "--out", str(tmp_path / "imported"))
+    printed = cli("recipes/import_demos.py", "--in", str(tmp_path / "gen.hdf5"), "--out", str(tmp_path / "imported"))
     assert "of dm_control point_mass-easy" in printed
     here("bc_oat", "--quick", "--suite", "dm_control", "--tasks", "point_mass-easy", "--out",
          str(tmp_path / "run"), "--demos-dir", str(tmp_path / "imported"), "--prefixes", "8",
