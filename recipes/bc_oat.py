@@ -29,6 +29,7 @@ from torchrl_oat import distributed, keys, metrics, report
 from torchrl_oat.agent import ChunkAgent, TokenAgent
 from torchrl_oat.bc import TRAIN_DEFAULTS, train_policy
 from torchrl_oat.chunk_policy import ChunkPolicy
+from torchrl_oat.collectors import use_forkserver
 from torchrl_oat.config import make_config, parse_fields
 from torchrl_oat.demos import ensure_demos, load_demos, package_versions
 from torchrl_oat.device import module_device, use_bf16
@@ -315,5 +316,6 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
+    use_forkserver()  # multiproc workers start from one import, not one each
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     main(tyro.cli(Args))

@@ -6,8 +6,10 @@ count, and data-parallel tokenizer training (torchrun, 2 ranks x 1 thread) again
     python recipes/benchmark_scaling.py --agent RUN --quick --out /tmp/scaling               # a smoke run
 
 ``collect``: the RL collector (:func:`torchrl_oat.collectors.make_collector`) of ``--num-envs`` envs (GRPO
-groups of ``--group-size``) over ``--batches`` batches of ``--num-envs`` complete trajectories, after one
-warm-up batch; simulator steps per second of collection alone (no updates). ``eval``: ``evaluate_agent`` of
+groups of ``--group-size``) over ``--batches`` batches of ``--num-envs`` complete trajectories, after its
+start-up (the workers' processes and envs, and the first batch, timed apart; the first multiproc configuration
+also starts the fork server, :func:`~torchrl_oat.collectors.use_forkserver`); simulator steps per second of
+collection alone (no updates). ``eval``: ``evaluate_agent`` of
 ``--eval-episodes`` fixed episodes per task at the agent's full prefix. ``ddp``: ``train_tokenizer.py`` for
 ``--ddp-steps`` steps, one process with 2 threads and ``torchrun --nproc-per-node 2`` (1 thread each), per
 seed, reporting steps/s and the validation MSE by prefix. ``update``: the learner's side of an iteration, one
@@ -33,7 +35,7 @@ import tyro
 
 from torchrl_oat import keys, metrics, report
 from torchrl_oat.agent import load_agent
-from torchrl_oat.collectors import make_collector
+from torchrl_oat.collectors import make_collector, use_forkserver
 from torchrl_oat.demos import load_demos
 from torchrl_oat.envs import DEFAULT_MAX_STEPS
 from torchrl_oat.evaluation import evaluate_agent
@@ -86,14 +88,14 @@ def collect_rate(agent, engine: str, workers: int, args: Args) -> dict:
     cfg = RLConfig(num_envs=args.num_envs, group_size=args.group_size, trajs_per_iter=args.num_envs,
                    collector=engine, workers=workers, max_steps=args.max_steps, progress=False)
     decisions = -(-(cfg.max_steps or DEFAULT_MAX_STEPS[agent.suite]) // agent.num_exec)
+    start = time.perf_counter()
     collector = make_collector(rollout_factories(agent, agent.tasks, cfg), agent.actor(),
                                trajs_per_batch=cfg.trajs_per_iter, collector=engine, workers=workers,
                                group=cfg.group_size, max_traj_len=decisions)
-    start = time.perf_counter()
     steps, tick = 0, None
     try:
         for i, batch in enumerate(collector):
-            if i == 0:  # warm-up: process start-up, first resets
+            if i == 0:  # start-up: the workers' processes, their envs, the first batch
                 warmup, tick = time.perf_counter() - start, time.perf_counter()
                 continue
             steps += trajectory_stats(batch)["env_steps"]
@@ -235,6 +237,7 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
+    use_forkserver()  # multiproc workers start from one import, not one each
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     torch.set_num_threads(2)
     main(tyro.cli(Args))

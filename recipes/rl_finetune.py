@@ -25,6 +25,7 @@ from torchrl.record.loggers import get_logger
 
 from torchrl_oat import report
 from torchrl_oat.agent import TokenAgent, load_agent
+from torchrl_oat.collectors import use_forkserver
 from torchrl_oat.demos import package_versions
 from torchrl_oat.depth import default_lengths
 from torchrl_oat.device import resolve_device
@@ -209,5 +210,6 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
+    use_forkserver()  # multiproc workers start from one import, not one each
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     main(tyro.cli(Args))

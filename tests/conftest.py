@@ -6,6 +6,10 @@ import pytest
 os.environ.setdefault("MUJOCO_GL", "egl")
 logging.getLogger("torchrl").setLevel(logging.WARNING)
 
+from torchrl_oat.collectors import use_forkserver  # noqa: E402  (after MUJOCO_GL)
+
+use_forkserver()  # the multiproc workers start as the recipes start them
+
 
 @pytest.fixture(scope="session")
 def mw_demos_dir(tmp_path_factory):

@@ -7,7 +7,8 @@ the engine — only the order in which they complete does.
 
 - ``local``: this process's policy steps one ``ParallelEnv`` (one process per env) — TorchRL's ``Collector``.
 - ``multiproc``: ``workers`` processes (TorchRL's ``MultiSyncCollector``), each stepping its share of the envs
-  serially with its own CPU copy of the policy.
+  serially with its own CPU copy of the policy. :func:`use_forkserver` (the recipes call it) starts them in
+  about a second instead of ~5 s each.
 - ``ray``: ``workers`` Ray actors (TorchRL's ``RayCollector``, on this machine or the cluster at ``ray_address``),
   each a ``Collector`` over its share of the envs. Its synchronous mode stacks the workers' batches, which must
   then have one shape: each worker (:class:`PaddedCollector`) pads its trajectories to
@@ -29,6 +30,7 @@ Examples:
 
 from __future__ import annotations
 
+import multiprocessing
 from collections.abc import Callable, Sequence
 from functools import partial
 
@@ -45,6 +47,28 @@ ENDLESS = 2**62
 """``total_frames`` of an endless ``RayCollector``."""
 VALID_KEY = ("collector", "valid")
 """Marks the real frames of a padded worker batch."""
+WORKER_MODULES = ("__main__", "torchrl_oat.agent", "torchrl_oat.collectors", "torchrl_oat.evaluation",
+                  "torchrl_oat.rl", "metaworld")
+"""What the fork server imports once for every ``multiproc`` worker (a missing one is skipped)."""
+
+
+def use_forkserver(preload: Sequence[str] = WORKER_MODULES) -> None:
+    """Start ``multiproc`` workers from a fork server that has imported ``preload`` once, instead of the start
+    method TorchRL sets when it is imported (spawn): there every worker is a fresh interpreter that imports torch,
+    TorchRL and this package (~5 s), and TorchRL starts its workers one after another, each start waiting for
+    the last worker to read its arguments, so N workers take ~N × 5 s to start. A worker forked from the server
+    starts in a fraction of a second, in a clean process (no threads inherited from this one), and receives its
+    envs and policy pickled, as with spawn. The start method is process-wide: call this first, in a script's
+    ``__main__`` block (the recipes do), before any worker starts.
+
+    Examples:
+        >>> import multiprocessing
+        >>> use_forkserver()
+        >>> multiprocessing.get_start_method()
+        'forkserver'
+    """
+    multiprocessing.set_start_method("forkserver", force=True)
+    multiprocessing.set_forkserver_preload(list(preload))
 
 
 def split_envs(factories: Sequence, workers: int, group: int = 1) -> list[list]:
