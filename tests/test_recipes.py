@@ -29,20 +29,19 @@ def run(*args, timeout=600):
     return proc.stdout
 
 
-def cli(script: str, *flags: str) -> str:
-    """``python <script> <flags>`` in this process: the script runs as ``__main__`` with ``sys.argv`` set, so its
-    command-line block and tyro's parsing run as a user's command does; returns what it printed. Torch's thread
-    count and global generator, and the logging configuration, are restored after it (recipes set them)."""
+@contextlib.contextmanager
+def in_this_process():
+    """Captures what a recipe run here prints (yields the buffer) and puts back what recipes set: torch's thread
+    count and global generator, the logging configuration, ``sys.argv``."""
     import torch
 
-    root, argv = logging.getLogger(), sys.argv
+    root, argv = logging.getLogger(), sys.argv[:]
     handlers, level, torchrl = root.handlers[:], root.level, logging.getLogger("torchrl").level
     threads, rng = torch.get_num_threads(), torch.random.get_rng_state()
     printed = io.StringIO()
     try:
-        sys.argv = [script, *flags]
         with contextlib.redirect_stdout(printed):
-            runpy.run_path(str(ROOT / script), run_name="__main__")
+            yield printed
     finally:
         sys.argv = argv
         root.handlers[:] = handlers
@@ -50,6 +49,14 @@ def cli(script: str, *flags: str) -> str:
         logging.getLogger("torchrl").setLevel(torchrl)
         torch.set_num_threads(threads)
         torch.random.set_rng_state(rng)
+
+
+def cli(script: str, *flags: str) -> str:
+    """``python <script> <flags>`` in this process: the script runs as ``__main__`` with ``sys.argv`` set, so its
+    command-line block and tyro's parsing run as a user's command does; returns what it printed."""
+    with in_this_process() as printed:
+        sys.argv = [script, *flags]
+        runpy.run_path(str(ROOT / script), run_name="__main__")
     return printed.getvalue()
 
 
@@ -65,20 +72,12 @@ def recipe(name: str):
 
 
 def here(name: str, *flags: str) -> str:
-    """Run a recipe in this process with ``flags`` as its command line; returns what it printed. Torch's thread
-    count and global generator are restored after it (recipes set both)."""
-    import torch
+    """A recipe's ``main`` on ``flags`` parsed as its command line, in this process; returns what it printed."""
     import tyro
 
     module = recipe(name)
-    threads, rng = torch.get_num_threads(), torch.random.get_rng_state()
-    printed = io.StringIO()
-    try:
-        with contextlib.redirect_stdout(printed):
-            module.main(tyro.cli(module.Args, args=list(flags)))
-    finally:
-        torch.set_num_threads(threads)
-        torch.random.set_rng_state(rng)
+    with in_this_process() as printed:
+        module.main(tyro.cli(module.Args, args=list(flags)))
     return printed.getvalue()
 
 
