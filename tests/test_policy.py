@@ -258,16 +258,20 @@ def test_bad_block_sizes_raise():
 def test_position_vocab_gives_each_position_its_own_rows():
     """Id j read at position p is row p * V + j, and position p is scored by its own rows only."""
     policy = small(position_vocab=True)
-    ids = torch.randint(50, (3, 8))
+    g = torch.Generator().manual_seed(0)
+    ids = torch.randint(50, (3, 8), generator=g)
+    # a random shift, not a constant one: the output norm centres the states, so a constant added to a row
+    # would move its logit by rounding only
+    shift = torch.randn(32, generator=g)
     base = policy.teacher_forced(obs(3), ids)
     with torch.no_grad():
-        policy.embed.weight[2 * 50 + ids[0, 2]] += 1.0  # id at position 2, as position 2 reads and scores it
+        policy.embed.weight[2 * 50 + ids[0, 2]] += shift  # id at position 2, as position 2 reads and scores it
     moved = policy.teacher_forced(obs(3), ids)
     torch.testing.assert_close(moved[:, :2], base[:, :2])  # positions 0, 1: neither read nor scored there
     assert not torch.allclose(moved[0, 2], base[0, 2])  # scored at position 2
     assert not torch.allclose(moved[0, 3:], base[0, 3:])  # read as the input after it
     with torch.no_grad():  # the same id's row of another position leaves this sequence's position 2 alone
-        policy.embed.weight[5 * 50 + ids[0, 2]] += 1.0
+        policy.embed.weight[5 * 50 + ids[0, 2]] += shift
     torch.testing.assert_close(policy.teacher_forced(obs(3), ids)[:, :5], moved[:, :5])
     with pytest.raises(ValueError, match="position_vocab needs fixed-length"):
         small(position_vocab=True, variable_length=True)
