@@ -47,6 +47,9 @@ from torchrl_oat.tokenizers.oat_config import OAT_REFERENCE
 from torchrl_oat.training import TrainConfig, checkpoint_seconds
 from torchrl_oat.windows import HORIZON, DemoWindows
 
+QUICK_BATCH = 32
+"""Policy batch of a --quick run (a smoke run: 256-window batches of 128 Bin ids took most of its time)."""
+
 
 @dataclass
 class Args:
@@ -237,9 +240,10 @@ def main(args: Args) -> dict:
                              **({"warmup": 5} if args.quick else {})})
         tick = time.perf_counter() - (checkpoint_seconds(out / "policy.ckpt") if args.resume else 0.0)
         blocks = {"block_size": args.block_size} if args.block_size != 1 else {}
+        batch = {"batch_size": QUICK_BATCH} if args.quick else {}
         policy = train_policy(windows, tok, cfg=cfg, checkpoint=out / "policy.ckpt", resume=args.resume,
                               logger=logger, device=device, code_smoothing=args.code_smoothing, **small, **blocks,
-                              **policy_fields)
+                              **batch, **policy_fields)
         seconds["policy"] = time.perf_counter() - tick
         if main_rank:
             policy.save(policy_path)
@@ -281,7 +285,7 @@ def main(args: Args) -> dict:
     obs = windows.val[:1].select(keys.OBS_HISTORY, keys.TASK)
     torch.set_num_threads(1)  # batch-1 decisions are op-overhead bound: one thread is fastest here
     latency = latency_by_prefix({name: (agent, k) for name, k in zip(evals, prefixes, strict=True)}, obs,
-                                rounds=2 if args.quick else 5)
+                                **({"rounds": 1, "repeats": 3} if args.quick else {"rounds": 5}))
 
     results = {
         "success_by_prefix": {k: e["success"] for k, e in evals.items()},

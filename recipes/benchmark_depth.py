@@ -94,11 +94,11 @@ def configs(args: Args, num_tokens: int) -> dict[str, int | DepthRule]:
 
 def visited_observations(agent: TokenAgent, count: int, seed: int) -> TensorDict:
     """``count`` observation histories ``[count]`` visited by the agent's full-length policy (spread evenly over
-    its tasks and over one episode each)."""
+    its tasks and over one episode each, under the run's own step cap)."""
     rows = []
     per_task = -(-count // len(agent.tasks))
     for task in agent.tasks:
-        env = agent.make_env(task, seed=seed)
+        env = agent.make_env(task, seed=seed, max_steps=agent.meta.get("max_steps"))
         with set_exploration_type(ExplorationType.RANDOM), torch.inference_mode():
             roll = env.rollout(10_000, agent.actor())
         env.close()
@@ -176,8 +176,9 @@ def evaluate_run(args: Args, path: str, out: Path, learned: str | None = None) -
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
         obs = visited_observations(agent, args.latency_obs, seed)
+        timing = {"rounds": 1, "repeats": 2} if args.quick else {"rounds": 3}
         latency |= {name: {str(k): ms for k, ms in by_k.items()}
-                    for name, by_k in latency_by_depth(missing, obs, rounds=1 if args.quick else 3).items()}
+                    for name, by_k in latency_by_depth(missing, obs, **timing).items()}
         torch.set_num_threads(threads)
         report.write_json(latency_file, latency)
     return {"evaluations": results, "latency_by_depth": latency, "num_tokens": agent.num_tokens}
