@@ -97,8 +97,9 @@ def run_one(name: str, model: dict, train: dict, windows: DemoWindows, steps: in
             "position_entropy": metrics.position_entropy(tok, x)}
 
 
-def step_costs(specs: list[tuple[str, dict, dict]], windows: DemoWindows, rounds: int = 3) -> dict[str, float]:
-    """CPU seconds per training step of each variant (fresh copies, 20 timed steps), timed in interleaved
+def step_costs(specs: list[tuple[str, dict, dict]], windows: DemoWindows, rounds: int = 3,
+               steps: int = 20) -> dict[str, float]:
+    """CPU seconds per training step of each variant (fresh copies, ``steps`` timed steps), timed in interleaved
     rounds; the median round counts. CPU time of this process, not wall time: runs side by side on a shared
     machine inflate each other's wall time unevenly (a wall-clock probe gave one variant 2,732 and 3,307 steps
     on two seeds)."""
@@ -113,7 +114,7 @@ def step_costs(specs: list[tuple[str, dict, dict]], windows: DemoWindows, rounds
     times = {name: [] for name in probes}
     for _ in range(rounds):
         for name, probe in probes.items():
-            rate = metrics.train_throughput(probe, x, bf16=use_bf16(None, x.device), batch=batches[name], steps=20,
+            rate = metrics.train_throughput(probe, x, bf16=use_bf16(None, x.device), batch=batches[name], steps=steps,
                                             clock=time.process_time)
             times[name].append(batches[name] / rate)
     return {name: statistics.median(t) for name, t in times.items()}
@@ -175,7 +176,8 @@ def main(args: Args) -> dict:
         demos = ensure_demos("metaworld", args.tasks, episodes=args.demos_per_task, out=demos_dir, seed=data_seed)
         windows = DemoWindows(demos, seed=data_seed)
         todo = any(not (out / f"{name}-seed{seed}{suffix}.json").exists() for name, _, _ in specs)
-        cost = step_costs(specs, windows) if todo else {}
+        probe = {"rounds": 1, "steps": 3} if args.quick else {}
+        cost = step_costs(specs, windows, **probe) if todo else {}
         for name, model, train in specs:
             path = out / f"{name}-seed{seed}{suffix}.json"
             if path.exists():
