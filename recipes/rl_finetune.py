@@ -84,6 +84,9 @@ class Args:
     """The fresh stop head's probability of stopping at each of them (0: never, so nothing to learn from)."""
     token_cost: float = RLConfig.token_cost
     """λ: each decision pays λ k / K for its k ids (with --adaptive-depth)."""
+    cost_solved_groups: bool = RLConfig.cost_solved_groups
+    """With --token-cost, also train on the groups that all succeed (the cost alone moves them: stop earlier);
+    --no-cost-solved-groups: only on groups whose successes differ."""
     stop_lr: float = RLConfig.stop_lr
     """Learning rate of the stop head (with --adaptive-depth)."""
     max_steps: int | None = None

@@ -13,7 +13,16 @@ from torchrl_oat.critic import make_critic
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.objectives import TokenPPOLoss, token_kl
 from torchrl_oat.policy import TOKEN_LOG_PROB_KEY, TokenPolicy
-from torchrl_oat.rl import GROUP_KEY, RLConfig, _advantages, finetune, ppo_update, rollout_env, trajectory_stats
+from torchrl_oat.rl import (
+    GROUP_KEY,
+    RLConfig,
+    _advantages,
+    finetune,
+    kept_returns,
+    ppo_update,
+    rollout_env,
+    trajectory_stats,
+)
 from torchrl_oat.tokenizers import BinTokenizer, OATTokenizer
 
 TASK = ["coffee-pull"]
@@ -227,10 +236,17 @@ def test_the_token_cost_is_each_decisions_own_and_teaches_the_head_to_stop_earli
     batch = bandit_batch(policy, torch.tensor([0, 0, 0, 0]), size=64)
     batch["next", "reward"] = torch.ones(64, 1)  # every decision succeeds: only the ids differ
     cost = 0.5 / 4
-    plain = MCAdvantage(64, prompt_key=GROUP_KEY, trajectory_return="sum", keep_return_bounds=(0.0, 1.0))
-    assert _advantages(batch.clone(), plain, None) is None  # GRPO drops an all-success group...
-    kept = MCAdvantage(64, prompt_key=GROUP_KEY, trajectory_return="sum", keep_return_bounds=(0.0, 1.0 + 1e-6))
-    data = _advantages(batch.clone(), kept, None, cost)  # ...unless its ids cost
+
+    def grpo(cfg):
+        return MCAdvantage(64, prompt_key=GROUP_KEY, trajectory_return="sum", keep_return_bounds=kept_returns(cfg))
+
+    assert _advantages(batch.clone(), grpo(RLConfig()), None) is None  # GRPO drops an all-success group...
+    solved_out = RLConfig(token_cost=0.5, cost_solved_groups=False)
+    assert _advantages(batch.clone(), grpo(solved_out), None, cost) is None  # ...also with a cost, if asked...
+    mixed = batch.clone()
+    mixed["next", "reward"][::2] = 0.0  # ...which still trains a group whose successes differ
+    assert _advantages(mixed, grpo(solved_out), None, cost).numel() == 64
+    data = _advantages(batch.clone(), grpo(RLConfig(token_cost=0.5)), None, cost)  # ...else kept for its ids
     used = (data[keys.ACTION_TOKENS_KEY] != keys.PAD).sum(-1, keepdim=True).float()
     torch.testing.assert_close(data["advantage"], -cost * (used - used.mean()))
 

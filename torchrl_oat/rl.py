@@ -23,7 +23,8 @@ reward summed over the chunk (``reward="sum"``). Learned adaptive depth (a polic
 charges each decision ``λ k_t / K`` for the ``k_t`` ids it wrote: PPO subtracts it from the decision's reward,
 GRPO from the decision's advantage (``-λ (k_t - k̄) / K``, ``k̄`` the batch mean) — an immediate, known cost,
 so it is credited to the decision that paid it, neither revives the groups whose successes are all equal nor is
-rescaled by a group's standard deviation (groups that all succeed are kept for it: their ids can still be saved).
+rescaled by a group's standard deviation (groups that all succeed are kept for it, their ids can still be saved,
+unless ``cost_solved_groups=False``: :func:`kept_returns`).
 Training episodes are seeded apart from the evaluation ones (``RL_SEED``). :func:`finetune` checkpoints
 atomically after every iteration and ``resume=True`` continues.
 
@@ -199,11 +200,8 @@ def finetune(
 
     advantage = None
     if cfg.algo == "grpo":
-        bounds = None
-        if cfg.reward == "success":  # drop groups that all failed (and all succeeded, unless their ids cost)
-            bounds = (0.0, 1.0 + 1e-6 if cfg.token_cost > 0 else 1.0)
         advantage = MCAdvantage(cfg.group_size, prompt_key=GROUP_KEY, trajectory_return="sum",
-                                keep_return_bounds=bounds)
+                                keep_return_bounds=kept_returns(cfg))
     actor = policy.with_prefix(k)
     # workers of the other engines act with CPU copies, which update_policy_weights_ refreshes after each update
     acting = actor if cfg.collector == "local" or device.type == "cpu" else copy.deepcopy(actor).cpu()
@@ -294,6 +292,22 @@ def dead_workers(collector) -> list[str]:
 def ids_written(data: TensorDictBase) -> torch.Tensor:
     """The ids each decision wrote ``[*B, 1]`` (float; the ones before a ``PAD`` suffix)."""
     return (data.get(keys.ACTION_TOKENS_KEY) != keys.PAD).sum(-1, keepdim=True).float()
+
+
+def kept_returns(cfg: RLConfig) -> tuple[float, float] | None:
+    """The open interval of mean group returns that GRPO trains on (``MCAdvantage``'s ``keep_return_bounds``):
+    under the sparse success, groups that all failed are dropped, and so are those that all succeeded unless
+    their ids cost (``token_cost > 0`` with ``cost_solved_groups``); ``None`` (every group) for dense rewards.
+
+    Examples:
+        >>> kept_returns(RLConfig()), kept_returns(RLConfig(token_cost=0.3))
+        ((0.0, 1.0), (0.0, 1.000001))
+        >>> kept_returns(RLConfig(token_cost=0.3, cost_solved_groups=False)), kept_returns(RLConfig(reward="sum"))
+        ((0.0, 1.0), None)
+    """
+    if cfg.reward != "success":
+        return None
+    return 0.0, 1.0 + 1e-6 if cfg.token_cost > 0 and cfg.cost_solved_groups else 1.0
 
 
 def _advantages(batch: TensorDictBase, advantage: MCAdvantage | None, loss: TokenPPOLoss,

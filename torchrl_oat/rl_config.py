@@ -5,11 +5,14 @@ Examples:
     (128, 0.0001)
     >>> run_fields({**vars(RLConfig()), "workers": 8}) == run_fields(vars(RLConfig()))   # how it collects
     True
+    >>> older = {k: v for k, v in vars(RLConfig()).items() if k != "cost_solved_groups"}
+    >>> run_fields(older) == run_fields(vars(RLConfig()))   # a field added since counts at its default
+    True
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 from torchrl_oat.collectors import COLLECTORS
 from torchrl_oat.transforms import REWARDS
@@ -58,6 +61,10 @@ class RLConfig:
     """Weight of the entropy bonus (0: none)."""
     token_cost: float = 0.0
     """``λ``: a decision that writes ``k`` of the ``K`` ids pays ``λ k / K`` (see the module; 0: no cost)."""
+    cost_solved_groups: bool = True
+    """With a token cost, GRPO also trains on the groups whose members all succeed: their ids are all they can
+    still save, so the cost alone moves them (towards stopping earlier). ``False``: only groups whose successes
+    differ train, and the cost acts beside a success signal, never alone."""
     gamma: float = 0.99
     """Discount per decision (PPO's GAE)."""
     lmbda: float = 0.95
@@ -116,5 +123,6 @@ EXECUTION_FIELDS = ("parallel", "collector", "workers", "ray_address", "progress
 
 def run_fields(config: dict) -> dict:
     """The fields of an ``asdict(RLConfig)`` that a resumed run must share with the one it resumes (how it
-    collects may change)."""
-    return {k: v for k, v in config.items() if k not in EXECUTION_FIELDS}
+    collects may change); a field the config predates counts at its default."""
+    defaults = {f.name: f.default for f in fields(RLConfig)}
+    return {k: v for k, v in {**defaults, **config}.items() if k not in EXECUTION_FIELDS}
