@@ -131,6 +131,29 @@ def test_reset_seed_reaches_the_env_through_transforms_and_batched_envs():
     batched.close()
 
 
+def test_task_cycle_runs_its_envs_episodes_in_turn_inside_a_batched_env():
+    from functools import partial
+
+    from torchrl_oat.envs.task_cycle import TaskCycle, task_cycle
+
+    tasks = ["box-close", "coffee-pull"]
+    factories = [partial(make_env, "metaworld", t, tasks=tasks, seed=i, max_steps=3) for i, t in enumerate(tasks)]
+    cycle = TaskCycle(factories)
+    seed = torch.tensor(1234)  # a given reset seed reaches the env whose turn it is
+    expected = make_env("metaworld", "coffee-pull", tasks=tasks).reset(TensorDict({"reset_seed": seed}))
+    assert int(cycle.reset()["task_id"]) == 0
+    assert torch.equal(cycle.reset(TensorDict({"reset_seed": seed}))["observation"], expected["observation"])
+    check_env_specs(cycle)
+    cycle.close()
+    batched = ParallelEnv(2, partial(task_cycle, factories))  # auto-resets go on in turn in each worker
+    td = batched.rollout(7, break_when_any_done=False)
+    assert td["task_id"].tolist() == [[0, 0, 0, 1, 1, 1, 0]] * 2 and td["reset_seed"][0].equal(td["reset_seed"][1])
+    batched.close()
+    assert task_cycle(factories[:1]).task == "box-close-v3"  # one env: itself
+    with pytest.raises(ValueError, match="specs differ"):  # a task one-hot over another task set
+        TaskCycle([factories[0], partial(make_env, "metaworld", "coffee-pull", max_steps=3)])
+
+
 def test_dm_control_success_is_a_reward_held_for_some_steps():
     from torchrl_oat.envs.dmc import SUCCESS, RewardHold
 

@@ -126,6 +126,24 @@ def test_group_members_start_from_the_same_state(tok):
     ppo.close()
 
 
+def test_groups_take_the_tasks_in_turn(tok):
+    torch.manual_seed(0)
+    policy = TokenPolicy(obs_dim=39, num_tasks=2, vocab_size=tok.vocab_size, num_tokens=tok.num_tokens, width=32,
+                         depth=1)
+    agent = TokenAgent(tok, policy, suite="metaworld", tasks=["box-close", "coffee-pull"], num_exec=8)
+    env = rollout_env(agent, agent.tasks, tiny_cfg(num_envs=2))  # one group, two tasks: they alternate
+    try:
+        episodes = [env.reset() for _ in range(3)]
+        assert [td[keys.TASK_ID].tolist() for td in episodes] == [[0, 0], [1, 1], [0, 0]]
+        assert all(td[GROUP_KEY][0] == td[GROUP_KEY][1] for td in episodes)  # the members' n-th episodes agree
+        assert len({int(td[GROUP_KEY][0]) for td in episodes}) == 3
+    finally:
+        env.close()
+    ppo = rollout_env(agent, agent.tasks, tiny_cfg(algo="ppo", num_envs=2))  # an env per task: each keeps its own
+    assert [ppo.reset()[keys.TASK_ID].tolist() for _ in range(2)] == [[0, 1], [0, 1]]
+    ppo.close()
+
+
 def test_collected_trajectories_are_complete_and_grouped(tok):
     policy = small_policy(tok)
     cfg = tiny_cfg(trajs_per_iter=6)

@@ -72,6 +72,7 @@ from torchrl_oat.collectors import batched_env, make_collector
 from torchrl_oat.critic import make_critic
 from torchrl_oat.device import module_device
 from torchrl_oat.envs import DEFAULT_MAX_STEPS, episode_seed, resolve_tasks
+from torchrl_oat.envs.task_cycle import task_cycle
 from torchrl_oat.evaluation import on_cpu
 from torchrl_oat.objectives import TokenPPOLoss
 from torchrl_oat.policy import PrefixActor
@@ -84,17 +85,36 @@ GROUP_KEY = keys.RESET_SEED
 CHECKPOINT_FORMAT = "torchrl_oat.rl/1"
 
 
+def task_slots(groups: int, num_tasks: int) -> list[list[int]]:
+    """The episodes' tasks of ``groups`` env groups over ``num_tasks`` tasks: group ``g``'s ``n``-th episode
+    runs task ``(g + n N) mod T`` (``N`` groups), so every task gets the same share of the episodes whether or
+    not ``N`` is a multiple of ``T``. Per group, its slots ``s = g + j N`` over one round (task ``s mod T``).
+
+    Examples:
+        >>> task_slots(2, 4)  # two groups, four tasks: tasks 0, 2 and 1, 3 in turn
+        [[0, 2], [1, 3]]
+        >>> task_slots(4, 2)  # more groups than tasks: each group keeps one task
+        [[0], [1], [2], [3]]
+    """
+    turns = num_tasks // math.gcd(groups, num_tasks)  # the episodes after which a group's tasks come round again
+    return [list(range(g, g + turns * groups, groups)) for g in range(groups)]
+
+
 def rollout_factories(agent: TokenAgent, tasks: Sequence[str], cfg: RLConfig, *, seed: int = 0,
                       start: int = 0) -> list:
     """The training envs' constructors (the agent's :meth:`~torchrl_oat.agent.Agent.make_env` with the RL reward
     and ``cfg.num_tokens`` ids): ``num_envs / G`` groups of ``G`` envs sharing one seed (GRPO; ``G = 1`` for
-    PPO), ``tasks`` (some of the agent's) assigned to groups in turn. ``start`` (the iteration a run (re)starts
-    at) moves the seed streams, so a resumed run does not replay the episodes it has seen."""
-    size = group_size(cfg)
+    PPO), the tasks in turn over each group's episodes (:func:`task_slots`; a
+    :class:`~torchrl_oat.envs.task_cycle.TaskCycle` where a group runs more than one), slot ``s`` of a group
+    with seed stream ``s``. ``start`` (the iteration a run (re)starts at) moves the seed streams, so a resumed
+    run does not replay the episodes it has seen."""
     agent = on_cpu(agent)  # the envs decode on the CPU
-    return [partial(agent.make_env, tasks[g % len(tasks)], seed=episode_seed(RL_SEED + seed, g, start),
-                    prefix=cfg.num_tokens, num_exec=cfg.num_exec, reward=cfg.reward, max_steps=cfg.max_steps)
-            for g in range(cfg.num_envs // size) for _ in range(size)]
+    options = {"prefix": cfg.num_tokens, "num_exec": cfg.num_exec, "reward": cfg.reward, "max_steps": cfg.max_steps}
+    size = group_size(cfg)
+    slots = task_slots(cfg.num_envs // size, len(tasks))
+    return [partial(task_cycle, [partial(agent.make_env, tasks[s % len(tasks)],
+                                         seed=episode_seed(RL_SEED + seed, s, start), **options) for s in group])
+            for group in slots for _ in range(size)]
 
 
 def rollout_env(agent: TokenAgent, tasks: Sequence[str], cfg: RLConfig, *, seed: int = 0, start: int = 0) -> EnvBase:
