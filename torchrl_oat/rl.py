@@ -10,10 +10,11 @@ sum over its tokens (``k`` may be a prefix: ``RLConfig.num_tokens``; the config 
    ``trajs_per_iter`` *complete* trajectories (``trajs_per_batch``, flat ``"cat"`` layout); after each update
    the workers receive the new weights (``update_policy_weights_``).
 2. Advantages. **GRPO**: envs come in groups of ``group_size`` that share their seed, so the ``n``-th
-   episode of every member starts from the same initial state; the group id is that episode's reset seed
-   (:data:`GROUP_KEY`). TorchRL's ``MCAdvantage`` holds trajectories until their group is complete and
-   writes ``(R - mean_group) / std_group`` to every decision (groups whose successes are all equal carry no
-   signal and are dropped). **PPO**: a critic (:func:`~torchrl_oat.critic.make_critic`) and GAE over decisions.
+   episode of every member starts from the same initial state, of the same task (the tasks come in turn over a
+   group's episodes: :func:`task_slots`); the group id is that episode's reset seed (:data:`GROUP_KEY`).
+   TorchRL's ``MCAdvantage`` holds trajectories until their group is complete and writes
+   ``(R - mean_group) / std_group`` to every decision (groups whose successes are all equal carry no signal and
+   are dropped). **PPO**: a critic (:func:`~torchrl_oat.critic.make_critic`) and GAE over decisions.
 3. ``epochs`` passes of :class:`~torchrl_oat.objectives.TokenPPOLoss` over a replay buffer of the decisions
    (``SamplerWithoutReplacement`` minibatches), Adam, gradient clipping.
 
