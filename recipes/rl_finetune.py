@@ -18,6 +18,7 @@ import logging
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import Literal
 
 import torch
 import tyro
@@ -82,6 +83,9 @@ class Args:
     """The prefix lengths a decision may stop after (default 1, 2, 4, .. below K)."""
     stop_init: float = 0.05
     """The fresh stop head's probability of stopping at each of them (0: never, so nothing to learn from)."""
+    stop_reads: Literal["next", "drawn"] = "next"
+    """What the stop head reads to stop after i ids: "next", the state of id i + 1 (one more pass where it stops),
+    or "drawn", the state id i was drawn from and id i (decided before the next pass)."""
     token_cost: float = RLConfig.token_cost
     """λ: each decision pays λ k / K for its k ids (with --adaptive-depth)."""
     cost_solved_groups: bool = RLConfig.cost_solved_groups
@@ -131,7 +135,7 @@ def main(args: Args) -> dict:
                              f"{list(tok.prefix_lengths)} ids")
         lengths = args.stop_lengths or default_lengths(policy.num_tokens)[:-1]
         try:
-            learner = policy.with_stop_head(lengths, args.stop_init)
+            learner = policy.with_stop_head(lengths, args.stop_init, args.stop_reads)
         except ValueError as err:
             raise SystemExit(f"--adaptive-depth: {err}") from None
     eval_seed, eval_envs = bc.get("seed", 0), args.num_envs_eval or bc.get("num_envs", 8)

@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -278,10 +279,10 @@ def test_position_vocab_gives_each_position_its_own_rows():
 
 
 # -- learned adaptive depth: the stop head ------------------------------------------------------------------
-def stop_policy(init, lengths=(1, 2, 4), **kw):
+def stop_policy(init, lengths=(1, 2, 4), reads="next", **kw):
     torch.manual_seed(0)
     plain = TokenPolicy(obs_dim=5, num_tasks=2, vocab_size=50, num_tokens=8, width=32, depth=1, **kw)
-    return plain, plain.with_stop_head(lengths, init)
+    return plain, plain.with_stop_head(lengths, init, reads)
 
 
 def stop_obs(n=64):
@@ -290,8 +291,9 @@ def stop_obs(n=64):
                       [n])
 
 
-def test_a_never_stopping_head_writes_the_plain_policys_ids():
-    plain, never = stop_policy(0.0)
+@pytest.mark.parametrize("reads", ["next", "drawn"])
+def test_a_never_stopping_head_writes_the_plain_policys_ids(reads):
+    plain, never = stop_policy(0.0, reads=reads)
     torch.manual_seed(3)
     a = plain(stop_obs())
     torch.manual_seed(3)
@@ -304,9 +306,10 @@ def test_a_never_stopping_head_writes_the_plain_policys_ids():
     assert never.stop_head.bias.grad.item() == 0 and torch.isfinite(never.stop_head.weight.grad).all()
 
 
+@pytest.mark.parametrize("reads", ["next", "drawn"])
 @pytest.mark.parametrize("use_cache", [True, False])
-def test_stopping_is_recorded_in_the_log_probs_and_get_dist(use_cache):
-    _, policy = stop_policy(0.3)
+def test_stopping_is_recorded_in_the_log_probs_and_get_dist(use_cache, reads):
+    _, policy = stop_policy(0.3, reads=reads)
     ids, logps = policy.sample(stop_obs(2000), use_cache=use_cache)
     depth = (ids != PAD).sum(-1)
     assert set(depth.unique().tolist()) == {1, 2, 4, 8}
@@ -320,11 +323,48 @@ def test_stopping_is_recorded_in_the_log_probs_and_get_dist(use_cache):
     assert (logps[stopped, 2:] == 0).all()
 
 
-def test_greedy_stops_where_the_head_says_more_likely_than_not():
+@pytest.mark.parametrize("reads", ["next", "drawn"])
+def test_greedy_stops_where_the_head_says_more_likely_than_not(reads):
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        assert stop_policy(0.4)[1](stop_obs())["vla_action", "depth"].eq(8).all()
-        assert stop_policy(0.6)[1](stop_obs())["vla_action", "depth"].eq(1).all()
-        assert stop_policy(0.6, lengths=(4,))[1](stop_obs())["vla_action", "depth"].eq(4).all()
+        assert stop_policy(0.4, reads=reads)[1](stop_obs())["vla_action", "depth"].eq(8).all()
+        assert stop_policy(0.6, reads=reads)[1](stop_obs())["vla_action", "depth"].eq(1).all()
+        assert stop_policy(0.6, lengths=(4,), reads=reads)[1](stop_obs())["vla_action", "depth"].eq(4).all()
+
+
+@pytest.mark.parametrize("reads", ["next", "drawn"])
+@pytest.mark.parametrize(("use_cache", "block_size"), [(True, 1), (False, 1), (True, 2)])
+def test_a_head_that_reads_its_inputs_is_scored_by_get_dist_as_it_sampled(reads, use_cache, block_size):
+    """Weights that make the stop depend on the state (and, reading "drawn", on the id just drawn): the sampled
+    log-probs are get_dist's, so PPO's ratio starts at 1."""
+    _, policy = stop_policy(0.3, lengths=(2, 4), reads=reads, block_size=block_size)
+    with torch.no_grad():
+        policy.stop_head.weight.normal_(std=0.15)
+    ids, logps = policy.sample(stop_obs(500), use_cache=use_cache)
+    depth = (ids != PAD).sum(-1)
+    assert set(depth.unique().tolist()) == {2, 4, 8}
+    td = stop_obs(500).set(keys.ACTION_TOKENS_KEY, ids)
+    torch.testing.assert_close(policy.get_dist(td).log_prob(ids), logps, atol=5e-5, rtol=0)
+
+
+def test_a_head_reading_the_drawn_id_depends_on_it_and_spends_no_pass_past_its_stop():
+    _, policy = stop_policy(0.5, lengths=(1,), reads="drawn")
+    with torch.no_grad():  # the stop logit reads only the drawn id's (normalised) row
+        policy.stop_head.weight.zero_()
+        policy.stop_head.bias.zero_()
+        policy.stop_head.weight[0, 32:].normal_()
+        stops = F.layer_norm(policy.embed.weight[:50], (32,)) @ policy.stop_head.weight[0, 32:] > 0  # [V]
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = policy(stop_obs(64))
+    ids, depth = td[keys.ACTION_TOKENS_KEY], td["vla_action", "depth"]
+    assert torch.equal(depth, torch.where(stops[ids[:, 0]], 1, 8)) and 0 < (depth == 1).sum() < 64
+    calls = []
+    step = policy.blocks[0].step
+    policy.blocks[0].step = lambda *a, **kw: calls.append(1) or step(*a, **kw)
+    for row in range(8):  # a decision that stops after one id ran one pass
+        calls.clear()
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            first = policy(stop_obs(8)[row : row + 1])[keys.ACTION_TOKENS_KEY][0, 0]
+        assert len(calls) == (1 if stops[first] else 8)
 
 
 def test_the_stop_head_saves_loads_and_refuses_bad_settings(tmp_path):
@@ -340,6 +380,11 @@ def test_the_stop_head_saves_loads_and_refuses_bad_settings(tmp_path):
         stop_policy(0.1, lengths=(2, 3), block_size=2)
     with pytest.raises(ValueError, match="stop_init must lie in"):
         plain.with_stop_head((1,), init=1.0)
+    with pytest.raises(ValueError, match="stop_reads must be 'next' or 'drawn'"):
+        plain.with_stop_head((1,), reads="last")
+    drawn = plain.with_stop_head((2,), reads="drawn")
+    drawn.save(tmp_path / "d.pt")
+    assert TokenPolicy.load(tmp_path / "d.pt").stop_head.reads == "drawn"
     with pytest.raises(ValueError, match="fixed-length ids"):
         TokenPolicy(obs_dim=5, num_tasks=2, vocab_size=50, num_tokens=8, variable_length=True, stop_lengths=(2,))
     from torchrl_oat.depth import ConfidenceRule

@@ -234,9 +234,10 @@ def small_oat():
                         encoder_depth=1, decoder_depth=1).eval()
 
 
-def test_learned_depth_collects_ragged_ids_whose_log_probs_get_dist_recomputes():
+@pytest.mark.parametrize("reads", ["next", "drawn"])
+def test_learned_depth_collects_ragged_ids_whose_log_probs_get_dist_recomputes(reads):
     oat = small_oat()
-    policy = small_policy(oat).with_stop_head((1, 2), init=0.3).eval()
+    policy = small_policy(oat).with_stop_head((1, 2), init=0.3, reads=reads).eval()
     batch = collect(policy, oat, tiny_cfg(trajs_per_iter=8))[0]
     ids = batch[keys.ACTION_TOKENS_KEY]
     used = (ids != keys.PAD).sum(-1)
@@ -292,5 +293,8 @@ def test_finetune_with_a_stop_head_and_a_token_cost_resumes_only_as_started(tmp_
     with pytest.raises(ValueError, match="stop head"):
         finetune(agent_of(small_policy(oat), oat), tiny_cfg(reward="sum", token_cost=0.5),
                  checkpoint=ckpt, resume=True)
+    with pytest.raises(ValueError, match="the same --stop-reads"):
+        finetune(agent_of(small_policy(oat).with_stop_head((1, 2), init=0.3, reads="drawn"), oat),
+                 tiny_cfg(reward="sum", token_cost=0.5), checkpoint=ckpt, resume=True)
     with pytest.raises(ValueError, match="token_cost must be >= 0"):
         RLConfig(token_cost=-1.0)

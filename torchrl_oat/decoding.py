@@ -5,7 +5,8 @@ A decision projects the memory's cross keys and values once, then runs one forwa
 id is drawn by the inverse CDF of one uniform read from ``uniforms [B, k]`` (drawn before the loop, so the loop
 holds only tensors and Python numbers and compiles; ``None``: every id is the argmax), or taken by argmax after
 ``greedy_after`` ids. A sequence ends early at the tokenizer's ``EOS`` (variable-length ids), where a depth
-rule says so (``stop``), or where the policy's stop head stops; its later ids are ``PAD`` with log-prob 0.
+rule says so (``stop``), or where the policy's stop head stops (reading the state of the next id, or the id just
+drawn and its state: then before the next pass); its later ids are ``PAD`` with log-prob 0.
 
 Examples:
     >>> import torch
@@ -53,6 +54,19 @@ def decide_ids(policy: TokenPolicy, obs: torch.Tensor, task: torch.Tensor, unifo
     cache = x.new_empty(len(policy.blocks), 2, B, h, k, d // h) if use_cache else None
     weights = [block.step_weights() for block in policy.blocks] if use_cache else None
     heads = policy.heads()  # gathered once per decision, as the blocks' weights
+    head = policy.stop_head
+    head_next, head_drawn = head is not None and head.reads == "next", head is not None and head.reads == "drawn"
+    go = None  # log(1 - σ(s)) of the rows that may have stopped before the next id: added to it
+
+    def stop_here(s: torch.Tensor, i: int) -> torch.Tensor:
+        """The stop head's decision at length ``i`` from its logits ``[B]`` → ``log(1 − σ(s))`` for the next id."""
+        nonlocal ended
+        halt, stop_logp, go_logp = head.decide(s, greedy)
+        halt = halt & ~ended
+        logps[:, i] = torch.where(halt, stop_logp, 0.0)  # the first PAD carries the stop
+        ended = ended | halt
+        return go_logp
+
     for i in range(0, k, b):  # one forward pass per block of n = min(b, k - i) ids at i..i+n-1
         n = min(b, k - i)
         if use_cache:
@@ -70,12 +84,8 @@ def decide_ids(policy: TokenPolicy, obs: torch.Tensor, task: torch.Tensor, unifo
                 ended = ended | rows
                 if ended.all():
                     break
-        go = None  # log(1 - σ(s)) of the rows that may stop here
-        if policy.stop_head is not None and i in policy.stop_lengths:
-            halt, stop_logp, go = policy.stop_head.decide(policy.stop_head.logit(policy.norm(x[:, -n])), greedy)
-            halt = halt & ~ended  # position i's state decides
-            logps[:, i] = torch.where(halt, stop_logp, 0.0)  # the first PAD carries the stop
-            ended = ended | halt
+        if head_next and i in policy.stop_lengths:  # position i's state decides
+            go = stop_here(policy.stop_head.logit(policy.norm(x[:, -n])), i)
             if ended.all():
                 break
         tail = greedy or (greedy_after is not None and i >= greedy_after)  # the whole block is argmax
@@ -86,6 +96,7 @@ def decide_ids(policy: TokenPolicy, obs: torch.Tensor, task: torch.Tensor, unifo
             tok, logp = torch.where(late, best, tok), torch.where(late, best_logp, logp)
         if go is not None:
             logp[:, 0] += go
+            go = None
         if not ragged:  # fixed length: no sequence ends early
             ids[:, i : i + n], logps[:, i : i + n] = tok, logp
         else:
@@ -101,6 +112,11 @@ def decide_ids(policy: TokenPolicy, obs: torch.Tensor, task: torch.Tensor, unifo
                     ended = ended | rows
                     if ended.all():
                         break
+            if head_drawn and i + n in policy.stop_lengths and i + n < k:  # the last id drawn and its state decide
+                row = policy.embed.weight[policy.rows(tok[:, -1:], i + n - 1)[:, 0]]  # [B, d]
+                go = stop_here(head.logit(policy.norm(x[:, -1]), row), i + n)
+                if ended.all():
+                    break
         if use_cache and i + n < k:  # the next block's inputs: this block's ids
             m = min(b, k - i - n)
             x = policy.embed(policy.rows(tok[:, :m], i)) + policy.pos[i + n : i + n + m]  # [B, m, d]

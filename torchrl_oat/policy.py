@@ -131,7 +131,8 @@ class TokenPolicy(TensorDictModuleBase):
         # [K, K] additive: causal, or block-causal for BAR
         self.register_buffer("causal", additive(block_causal_mask(num_tokens, cfg.block_size)), persistent=False)
         self.stop_lengths = cfg.stop_lengths
-        self.stop_head = StopHead(width, num_tokens, self.stop_lengths, cfg.stop_init) if self.stop_lengths else None
+        self.stop_head = StopHead(width, num_tokens, self.stop_lengths, cfg.stop_init,
+                                                                 cfg.stop_reads) if self.stop_lengths else None
         if self.stop_head is not None:
             self.out_keys.append(DEPTH_KEY)
 
@@ -222,7 +223,9 @@ class TokenPolicy(TensorDictModuleBase):
         raw = self.sampling.scale(self.output_logits(x).float())
         if self.stop_head is None:
             return TokenDist(self.sampling.mask(raw), self.eos, raw_logits=raw)
-        joint = self.stop_head.joint(self.sampling.mask(raw), self.stop_head.logit(self.norm(x)))
+        ids = td.get(keys.ACTION_TOKENS_KEY)
+        s = self.stop_head.position_logits(self.norm(x), self.embed(self.rows(ids.clamp_min(0))))
+        joint = self.stop_head.joint(self.sampling.mask(raw), s)
         return TokenDist(joint, self.num_outputs, raw_logits=raw)
 
     # -- sampling ------------------------------------------------------------------------------------
@@ -298,13 +301,14 @@ class TokenPolicy(TensorDictModuleBase):
             tensordict.set(DEPTH_KEY, (ids != PAD).sum(-1).reshape(batch))
         return tensordict
 
-    def with_stop_head(self, lengths: Sequence[int], init: float = 0.05) -> TokenPolicy:
-        """A copy of this policy with a fresh stop head at ``lengths`` (see :class:`TokenPolicyConfig`'s
-        ``stop_lengths``): the same weights, stopping with probability ``init`` at each of them until trained
-        (``init = 0``: never, the ids this policy writes)."""
+    def with_stop_head(self, lengths: Sequence[int], init: float = 0.05, reads: str = "next") -> TokenPolicy:
+        """A copy of this policy with a fresh stop head at ``lengths`` reading ``reads`` (see
+        :class:`TokenPolicyConfig`'s ``stop_lengths`` and ``stop_reads``): the same weights, stopping with
+        probability ``init`` at each of them until trained (``init = 0``: never, the ids this policy writes)."""
         if self.stop_head is not None:
             raise ValueError(f"this policy has a stop head already (at {list(self.stop_lengths)})")
-        policy = type(self)(**{**self.config, "stop_lengths": tuple(lengths), "stop_init": init})
+        policy = type(self)(**{**self.config, "stop_lengths": tuple(lengths), "stop_init": init,
+                               "stop_reads": reads})
         missing, unexpected = policy.load_state_dict(self.state_dict(), strict=False)
         if unexpected or set(missing) != {"stop_head.weight", "stop_head.bias"}:
             raise RuntimeError(f"with_stop_head: unexpected state mismatch (missing {missing}, extra {unexpected})")

@@ -50,11 +50,17 @@ class TokenPolicyConfig:
     stop_init: float = 0.0
     """The fresh stop head's probability of stopping at each of those lengths, for every observation (its weights
     start at 0); 0 never stops: the policy then decides exactly as without the head."""
+    stop_reads: str = "next"
+    """What the stop head reads to stop after ``i`` ids: ``"next"``, the state at position ``i`` (which the next id's
+    pass computes: stopping after ``i`` ids costs ``i + 1`` passes); ``"drawn"``, the state id ``i`` was drawn from
+    and id ``i``'s embedding row (decided right after drawing it: ``i`` passes, as a fixed prefix ``i``)."""
 
     def __post_init__(self):
         object.__setattr__(self, "stop_lengths", tuple(sorted({int(i) for i in self.stop_lengths})))
         if not 0.0 <= self.stop_init < 1.0:
             raise ValueError(f"stop_init must lie in [0, 1), got {self.stop_init}")
+        if self.stop_reads not in ("next", "drawn"):
+            raise ValueError(f"stop_reads must be 'next' or 'drawn', got {self.stop_reads!r}")
         if self.block_size < 1:
             raise ValueError(f"block_size must be >= 1, got {self.block_size}")
         if self.temperature <= 0:

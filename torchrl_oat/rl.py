@@ -210,6 +210,11 @@ def finetune(
             raise ValueError(f"{path} holds a policy {'with' if 'stop_head.bias' in state['policy'] else 'without'} "
                              f"a stop head and this one is {'with' if policy.stop_head is not None else 'without'}: "
                              "resume it as it was started (--adaptive-depth or not)")
+        head = state["policy"].get("stop_head.weight")
+        if head is not None and head.shape != policy.stop_head.weight.shape:
+            raise ValueError(f"{path} holds a stop head of {head.shape[-1]} inputs and this one reads "
+                             f"{policy.stop_head.reads!r} ({policy.stop_head.weight.shape[-1]} inputs): resume it "
+                             "as it was started (the same --stop-reads)")
         policy.load_state_dict(state["policy"])
         if critic is not None:
             critic.load_state_dict(state["critic"])
