@@ -83,9 +83,9 @@ class Args:
     """The prefix lengths a decision may stop after (default 1, 2, 4, .. below K)."""
     stop_init: float = 0.05
     """The fresh stop head's probability of stopping at each of them (0: never, so nothing to learn from)."""
-    stop_reads: Literal["next", "drawn"] = "next"
-    """What the stop head reads to stop after i ids: "next", the state of id i + 1 (one more pass where it stops),
-    or "drawn", the state id i was drawn from and id i (decided before the next pass)."""
+    stop_reads: Literal["next", "drawn"] = "drawn"
+    """What the stop head reads to stop after i ids: "drawn", the state id i was drawn from and id i (decided
+    before the next pass, so i passes), or "next", the state of id i + 1 (one more pass where it stops)."""
     token_cost: float = RLConfig.token_cost
     """λ: each decision pays λ k / K for its k ids (with --adaptive-depth)."""
     cost_solved_groups: bool = RLConfig.cost_solved_groups

@@ -7,9 +7,10 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_oat import keys
+from torchrl_oat.checkpoint import module_from_payload, module_payload
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.objectives import IGNORE, TokenBCLoss, token_targets
-from torchrl_oat.policy import LOG_PROB_KEY, PAD, TOKEN_LOG_PROB_KEY, TokenPolicy
+from torchrl_oat.policy import FILE_FORMAT, LOG_PROB_KEY, PAD, TOKEN_LOG_PROB_KEY, TokenPolicy
 from torchrl_oat.tokenizers.factory import build_tokenizer
 from torchrl_oat.training import TrainConfig, fit
 
@@ -382,9 +383,12 @@ def test_the_stop_head_saves_loads_and_refuses_bad_settings(tmp_path):
         plain.with_stop_head((1,), init=1.0)
     with pytest.raises(ValueError, match="stop_reads must be 'next' or 'drawn'"):
         plain.with_stop_head((1,), reads="last")
-    drawn = plain.with_stop_head((2,), reads="drawn")
+    drawn = plain.with_stop_head((2,))
     drawn.save(tmp_path / "d.pt")
-    assert TokenPolicy.load(tmp_path / "d.pt").stop_head.reads == "drawn"
+    assert TokenPolicy.load(tmp_path / "d.pt").stop_head.reads == "drawn"  # the default of a new head
+    old = module_payload(policy, FILE_FORMAT)  # a head saved before stop_reads existed read "next"
+    old["config"] = {k: v for k, v in old["config"].items() if k != "stop_reads"}
+    assert module_from_payload(TokenPolicy, old, FILE_FORMAT).stop_head.reads == "next"
     with pytest.raises(ValueError, match="fixed-length ids"):
         TokenPolicy(obs_dim=5, num_tasks=2, vocab_size=50, num_tokens=8, variable_length=True, stop_lengths=(2,))
     from torchrl_oat.depth import ConfidenceRule

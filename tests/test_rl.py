@@ -294,7 +294,7 @@ def test_finetune_with_a_stop_head_and_a_token_cost_resumes_only_as_started(tmp_
         finetune(agent_of(small_policy(oat), oat), tiny_cfg(reward="sum", token_cost=0.5),
                  checkpoint=ckpt, resume=True)
     with pytest.raises(ValueError, match="the same --stop-reads"):
-        finetune(agent_of(small_policy(oat).with_stop_head((1, 2), init=0.3, reads="drawn"), oat),
+        finetune(agent_of(small_policy(oat).with_stop_head((1, 2), init=0.3, reads="next"), oat),
                  tiny_cfg(reward="sum", token_cost=0.5), checkpoint=ckpt, resume=True)
     with pytest.raises(ValueError, match="token_cost must be >= 0"):
         RLConfig(token_cost=-1.0)

@@ -301,10 +301,11 @@ class TokenPolicy(TensorDictModuleBase):
             tensordict.set(DEPTH_KEY, (ids != PAD).sum(-1).reshape(batch))
         return tensordict
 
-    def with_stop_head(self, lengths: Sequence[int], init: float = 0.05, reads: str = "next") -> TokenPolicy:
+    def with_stop_head(self, lengths: Sequence[int], init: float = 0.05, reads: str = "drawn") -> TokenPolicy:
         """A copy of this policy with a fresh stop head at ``lengths`` reading ``reads`` (see
-        :class:`TokenPolicyConfig`'s ``stop_lengths`` and ``stop_reads``): the same weights, stopping with
-        probability ``init`` at each of them until trained (``init = 0``: never, the ids this policy writes)."""
+        :class:`TokenPolicyConfig`'s ``stop_lengths`` and ``stop_reads``; ``"drawn"`` by default: a decision that
+        stops after ``i`` ids then runs ``i`` passes): the same weights, stopping with probability ``init`` at each
+        of them until trained (``init = 0``: never, the ids this policy writes)."""
         if self.stop_head is not None:
             raise ValueError(f"this policy has a stop head already (at {list(self.stop_lengths)})")
         policy = type(self)(**{**self.config, "stop_lengths": tuple(lengths), "stop_init": init,

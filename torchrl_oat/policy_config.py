@@ -53,7 +53,9 @@ class TokenPolicyConfig:
     stop_reads: str = "next"
     """What the stop head reads to stop after ``i`` ids: ``"next"``, the state at position ``i`` (which the next id's
     pass computes: stopping after ``i`` ids costs ``i + 1`` passes); ``"drawn"``, the state id ``i`` was drawn from
-    and id ``i``'s embedding row (decided right after drawing it: ``i`` passes, as a fixed prefix ``i``)."""
+    and id ``i``'s embedding row (decided right after drawing it: ``i`` passes, as a fixed prefix ``i``). The field's
+    default is ``"next"`` because every head saved before the field existed reads so;
+    :meth:`~torchrl_oat.policy.TokenPolicy.with_stop_head` and ``rl_finetune.py`` add ``"drawn"`` heads."""
 
     def __post_init__(self):
         object.__setattr__(self, "stop_lengths", tuple(sorted({int(i) for i in self.stop_lengths})))
