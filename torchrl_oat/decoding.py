@@ -30,10 +30,22 @@ from torchrl_oat.keys import PAD
 
 if TYPE_CHECKING:
     from torchrl_oat.policy import TokenPolicy
+    from torchrl_oat.stop_head import StopHead
 
 StopRule = Callable[[int, torch.Tensor, torch.Tensor], "torch.Tensor | None"]
 """``stop(i, ids [B, i], logp [B, n, V']) -> ended rows [B] | None``; ``logp`` of the next block, or of the block
 just drawn where ``stop.reads == "drawn"`` (see :meth:`TokenPolicy.sample`)."""
+
+
+def _stop_at(head: StopHead, s: torch.Tensor, i: int, ended: torch.Tensor, logps: torch.Tensor,
+             greedy: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """The stop head's decision at length ``i`` from its logits ``s [B]``: the rows that stop write their stop's
+    log-prob at ``logps[:, i]`` (the first ``PAD`` carries it) → (the rows ended now ``[B]``, ``log(1 − σ(s))`` to
+    add to the next id's)."""
+    halt, stop_logp, go = head.decide(s, greedy)
+    halt = halt & ~ended
+    logps[:, i] = torch.where(halt, stop_logp, 0.0)
+    return ended | halt, go
 
 
 def decide_ids(policy: TokenPolicy, obs: torch.Tensor, task: torch.Tensor, uniforms: torch.Tensor | None, k: int,
@@ -57,16 +69,6 @@ def decide_ids(policy: TokenPolicy, obs: torch.Tensor, task: torch.Tensor, unifo
     head = policy.stop_head
     head_next, head_drawn = head is not None and head.reads == "next", head is not None and head.reads == "drawn"
     go = None  # log(1 - σ(s)) of the rows that may have stopped before the next id: added to it
-
-    def stop_here(s: torch.Tensor, i: int) -> torch.Tensor:
-        """The stop head's decision at length ``i`` from its logits ``[B]`` → ``log(1 − σ(s))`` for the next id."""
-        nonlocal ended
-        halt, stop_logp, go_logp = head.decide(s, greedy)
-        halt = halt & ~ended
-        logps[:, i] = torch.where(halt, stop_logp, 0.0)  # the first PAD carries the stop
-        ended = ended | halt
-        return go_logp
-
     for i in range(0, k, b):  # one forward pass per block of n = min(b, k - i) ids at i..i+n-1
         n = min(b, k - i)
         if use_cache:
@@ -85,7 +87,7 @@ def decide_ids(policy: TokenPolicy, obs: torch.Tensor, task: torch.Tensor, unifo
                 if ended.all():
                     break
         if head_next and i in policy.stop_lengths:  # position i's state decides
-            go = stop_here(policy.stop_head.logit(policy.norm(x[:, -n])), i)
+            ended, go = _stop_at(head, head.logit(policy.norm(x[:, -n])), i, ended, logps, greedy)
             if ended.all():
                 break
         tail = greedy or (greedy_after is not None and i >= greedy_after)  # the whole block is argmax
@@ -114,7 +116,7 @@ def decide_ids(policy: TokenPolicy, obs: torch.Tensor, task: torch.Tensor, unifo
                         break
             if head_drawn and i + n in policy.stop_lengths and i + n < k:  # the last id drawn and its state decide
                 row = policy.embed.weight[policy.rows(tok[:, -1:], i + n - 1)[:, 0]]  # [B, d]
-                go = stop_here(head.logit(policy.norm(x[:, -1]), row), i + n)
+                ended, go = _stop_at(head, head.logit(policy.norm(x[:, -1]), row), i + n, ended, logps, greedy)
                 if ended.all():
                     break
         if use_cache and i + n < k:  # the next block's inputs: this block's ids
