@@ -381,7 +381,7 @@ def test_the_stop_head_saves_loads_and_refuses_bad_settings(tmp_path):
         stop_policy(0.1, lengths=(2, 3), block_size=2)
     with pytest.raises(ValueError, match="stop_init must lie in"):
         plain.with_stop_head((1,), init=1.0)
-    with pytest.raises(ValueError, match="stop_reads must be 'next' or 'drawn'"):
+    with pytest.raises(ValueError, match="stop_reads must be one of"):
         plain.with_stop_head((1,), reads="last")
     drawn = plain.with_stop_head((2,))
     drawn.save(tmp_path / "d.pt")

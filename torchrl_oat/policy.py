@@ -131,8 +131,8 @@ class TokenPolicy(TensorDictModuleBase):
         # [K, K] additive: causal, or block-causal for BAR
         self.register_buffer("causal", additive(block_causal_mask(num_tokens, cfg.block_size)), persistent=False)
         self.stop_lengths = cfg.stop_lengths
-        self.stop_head = StopHead(width, num_tokens, self.stop_lengths, cfg.stop_init,
-                                                                 cfg.stop_reads) if self.stop_lengths else None
+        self.stop_head = (StopHead(width, num_tokens, self.stop_lengths, cfg.stop_init, cfg.stop_reads)
+                          if self.stop_lengths else None)
         if self.stop_head is not None:
             self.out_keys.append(DEPTH_KEY)
 

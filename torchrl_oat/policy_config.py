@@ -17,6 +17,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from torchrl_oat.stop_head import READS
+
 
 @dataclass(frozen=True)
 class TokenPolicyConfig:
@@ -61,8 +63,8 @@ class TokenPolicyConfig:
         object.__setattr__(self, "stop_lengths", tuple(sorted({int(i) for i in self.stop_lengths})))
         if not 0.0 <= self.stop_init < 1.0:
             raise ValueError(f"stop_init must lie in [0, 1), got {self.stop_init}")
-        if self.stop_reads not in ("next", "drawn"):
-            raise ValueError(f"stop_reads must be 'next' or 'drawn', got {self.stop_reads!r}")
+        if self.stop_reads not in READS:
+            raise ValueError(f"stop_reads must be one of {READS}, got {self.stop_reads!r}")
         if self.block_size < 1:
             raise ValueError(f"block_size must be >= 1, got {self.block_size}")
         if self.temperature <= 0:
