@@ -92,6 +92,12 @@ def test_shapes_over_a_grid(kind, horizon, dim, num_tokens):
     assert (tok.horizon, tok.action_dim) == (horizon, dim)
 
 
+def test_decode_takes_the_compiled_flag_as_the_agent_passes_it(tok):
+    """``TokenAgent.chunk`` calls ``decode(ids, compiled)`` positionally, for every kind."""
+    ids = tok.encode(smooth_chunks(3, 32, 4, seed=2))
+    assert torch.equal(tok.decode(ids, False), tok.decode(ids))
+
+
 def test_fast_shapes(tok):
     chunks = smooth_chunks(6, 32, 4, seed=1)
     ids = tok.encode(chunks)

@@ -155,9 +155,10 @@ class FASTTokenizer(ChunkTokenizer):
         check_pad_suffix(pad)
 
     # -- ChunkTokenizer ------------------------------------------------------------------------------
-    def decode(self, ids: torch.Tensor) -> torch.Tensor:
-        """Ids ``[*B, L]`` → raw chunk ``[*B, H, D]``; an undecodable sequence gives raw zeros (hold still)."""
-        chunk = super().decode(ids)
+    def decode(self, ids: torch.Tensor, compiled: bool = False) -> torch.Tensor:
+        """Ids ``[*B, L]`` → raw chunk ``[*B, H, D]``; an undecodable sequence gives raw zeros (hold still).
+        ``compiled`` as :meth:`ChunkTokenizer.decode`."""
+        chunk = super().decode(ids, compiled)
         failed = self.last_failed.reshape(chunk.shape[:-2])
         return torch.where(failed[..., None, None], torch.zeros_like(chunk), chunk)
 
