@@ -45,7 +45,7 @@ from torchrl_oat.tokenizers import REGISTRY, load_tokenizer
 from torchrl_oat.tokenizers.factory import KINDS
 from torchrl_oat.tokenizers.oat_config import OAT_REFERENCE
 from torchrl_oat.training import TrainConfig, checkpoint_seconds
-from torchrl_oat.windows import HORIZON, DemoWindows
+from torchrl_oat.windows import HORIZON, NUM_EXEC, DemoWindows
 
 QUICK_BATCH = 32
 """Policy batch of a --quick run (a smoke run: 256-window batches of 128 Bin ids took most of its time)."""
@@ -98,8 +98,9 @@ class Args:
     balance_tasks: bool | None = None
     """Training batches weigh every task the same (default: when the tasks' window counts differ by over 2x,
     e.g. dm_control's scripted set; MetaWorld MT4 stays uniform over windows)."""
-    num_exec: int = 16
-    """Actions executed per decision (of the 32 in a chunk)."""
+    num_exec: int = NUM_EXEC
+    """Actions executed per decision (of the 32 in a chunk). On a finished run, another value evaluates the same
+    agent again into files of its own (``eval/k8-exec8.json``, ``results-exec8.json``)."""
     greedy: bool = False
     """Evaluate with argmax ids (TorchRL DETERMINISTIC) instead of sampling (temperature 1, top-k 10, the paper)."""
     greedy_after: int | None = None
@@ -195,6 +196,7 @@ def main(args: Args) -> dict:
     # one adds the time its checkpoint holds)
     seconds_path = out / "train_seconds.json"
     seconds = json.loads(seconds_path.read_text()) if seconds_path.exists() else {}
+    trained = False  # whether this call trains a stage (then it writes the agent file)
 
     # 2. tokenizer
     tok, tok_summary = None, {"kind": "none", "num_tokens": None}
@@ -213,7 +215,7 @@ def main(args: Args) -> dict:
             tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
                                   checkpoint=out / "tokenizer.ckpt", resume=args.resume, logger=logger,
                                   device=device, **model)
-            seconds["tokenizer"] = time.perf_counter() - tick
+            seconds["tokenizer"], trained = time.perf_counter() - tick, True
             if main_rank:
                 tok.save(tok_path)
                 report.write_json(seconds_path, seconds)
@@ -244,7 +246,7 @@ def main(args: Args) -> dict:
         policy = train_policy(windows, tok, cfg=cfg, checkpoint=out / "policy.ckpt", resume=args.resume,
                               logger=logger, device=device, code_smoothing=args.code_smoothing, **small, **blocks,
                               **batch, **policy_fields)
-        seconds["policy"] = time.perf_counter() - tick
+        seconds["policy"], trained = time.perf_counter() - tick, True
         if main_rank:
             policy.save(policy_path)
             report.write_json(seconds_path, seconds)
@@ -255,12 +257,15 @@ def main(args: Args) -> dict:
     # the trained agent as one file: policy, tokenizer, and what an env needs to serve it
     contract = {"suite": args.suite, "tasks": meta["tasks"], "num_exec": args.num_exec, "meta": asdict(args)}
     agent = ChunkAgent(policy, **contract) if tok is None else TokenAgent(tok, policy, **contract)
-    agent.save(out / "agent.pt")
+    if trained or not (out / "agent.pt").exists():  # a later evaluation (another --num-exec) leaves it as trained
+        agent.save(out / "agent.pt")
 
     # 4. closed-loop evaluation per prefix length, and latency at batch 1
     prefixes = (metrics.prefix_lengths_for(tok, args.prefixes) if tok is not None else []) or [None]
     exploration = ExplorationType.DETERMINISTIC if args.greedy else ExplorationType.RANDOM
     decoding = "-greedy" if args.greedy else "" if args.greedy_after is None else f"-greedy-after{args.greedy_after}"
+    if args.num_exec != NUM_EXEC:  # another execution of the same decisions: its own files, beside the default's
+        decoding += f"-exec{args.num_exec}"
     evals = {}
     for k in prefixes:
         name = str(k or (tok.num_tokens if tok is not None else "chunk"))

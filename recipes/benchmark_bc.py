@@ -10,7 +10,9 @@ on demos shared per seed (``<demos-root>/<suite>-<tasks>-<n>-seed<s>``, bc_oat's
 continuous baseline given OAT's training wall time (tokenizer + policy, same seed) instead of the same policy
 steps: its step count is OAT's training seconds over the plain ``none`` run's seconds per step. ``KIND@bN``
 (e.g. ``oat@b4``) trains the token policy with block-wise decoding, ``N`` ids per forward pass, on the
-tokenizer of the same seed's ``KIND`` run (copied, so that only the decoding differs).
+tokenizer of the same seed's ``KIND`` run (copied, so that only the decoding differs). ``--num-exec N`` (actions
+executed per decision, bc_oat's default 16) evaluates the same trained runs again, training any that are missing,
+into files of their own (``results-execN.json`` beside the default's), and aggregates those.
 
 The aggregate — success per k with the mean over seeds and a 95% two-level bootstrap interval (seeds, then
 episodes), the seeds' standard deviation, the share of the expert, per-task means, tokenizer MSE by prefix
@@ -34,6 +36,7 @@ import tyro
 
 from torchrl_oat import report
 from torchrl_oat.stats import counts_from_eval, mean_interval, paired_difference, success_interval
+from torchrl_oat.windows import HORIZON, NUM_EXEC
 
 ROOT = Path(__file__).resolve().parents[1]
 WALL = "none@wall"
@@ -71,6 +74,8 @@ class Args:
     """Run directories and the aggregate (default runs/benchmark_bc/<suite>-<tasks>)."""
     docs: str | None = None
     """Also write the aggregate as ``<docs>.{md,json}`` and ``<docs>.png`` (e.g. docs/results/metaworld_mt4)."""
+    num_exec: int = NUM_EXEC
+    """Actions executed per decision (bc_oat --num-exec): another value evaluates the same runs again."""
     bc_args: str = ""
     """Extra flags for every bc_oat run, given with an equals sign: ``--bc-args="--prefixes 8"``."""
     aggregate_only: bool = False
@@ -81,6 +86,12 @@ class Args:
 
 def run_dir(args: Args, method: str, seed: int) -> Path:
     return Path(args.out) / f"{method.replace('@', '-')}-seed{seed}"
+
+
+def results_file(args: Args, method: str, seed: int) -> Path:
+    """The run's ``results.json``, or, under another ``--num-exec``, the one bc_oat writes beside it."""
+    suffix = "" if args.num_exec == NUM_EXEC else f"-exec{args.num_exec}"
+    return run_dir(args, method, seed) / f"results{suffix}.json"
 
 
 def styled(args: Args) -> str:
@@ -94,7 +105,7 @@ def demos_dir(args: Args, seed: int) -> Path:
 
 def wall_matched_steps(args: Args, seed: int) -> int:
     """Policy steps that give the continuous baseline OAT's training seconds (same seed, finished runs)."""
-    oat, plain = (json.loads((run_dir(args, m, seed) / "results.json").read_text()) for m in ("oat", "none"))
+    oat, plain = (json.loads(results_file(args, m, seed).read_text()) for m in ("oat", "none"))
     budget = sum(oat["train_seconds"].values())
     per_step = plain["train_seconds"]["policy"] / plain["policy_steps"]
     return max(1, round(budget / per_step))
@@ -102,10 +113,10 @@ def wall_matched_steps(args: Args, seed: int) -> int:
 
 def run_one(args: Args, method: str, seed: int) -> dict:
     """One bc_oat run (skipped when finished); returns its results."""
-    out = run_dir(args, method, seed)
-    if (out / "results.json").exists():
-        print(f"== {method} seed {seed}: done ({out / 'results.json'})", flush=True)
-        return json.loads((out / "results.json").read_text())
+    out, done = run_dir(args, method, seed), results_file(args, method, seed)
+    if done.exists():
+        print(f"== {method} seed {seed}: done ({done})", flush=True)
+        return json.loads(done.read_text())
     kind, block = split_method(method)
     if block > 1:  # the same tokenizer as the plain run of this seed: only the decoding differs
         plain = run_dir(args, kind, seed) / "tokenizer.pt"
@@ -114,7 +125,8 @@ def run_one(args: Args, method: str, seed: int) -> dict:
             shutil.copyfile(plain, out / "tokenizer.pt")
     flags = ["--tokenizer", "none" if method == WALL else kind, "--seed", str(seed), "--out", str(out),
              "--demos-dir", str(demos_dir(args, seed)), "--suite", args.suite, "--tasks", args.tasks,
-             "--demos-per-task", str(args.demos_per_task), "--demo-styles", str(args.styles), "--resume",
+             "--demos-per-task", str(args.demos_per_task), "--demo-styles", str(args.styles),
+             "--num-exec", str(args.num_exec), "--resume",
              *shlex.split(args.bc_args)]
     if args.quick:
         flags.append("--quick")
@@ -124,7 +136,7 @@ def run_one(args: Args, method: str, seed: int) -> dict:
         flags += ["--block-size", str(block)]
     print(f"== {method} seed {seed}: bc_oat.py {' '.join(flags)}", flush=True)
     subprocess.run([sys.executable, str(ROOT / "recipes" / "bc_oat.py"), *flags], check=True)
-    return json.loads((out / "results.json").read_text())
+    return json.loads(done.read_text())
 
 
 def ordered(methods: list[str]) -> list[str]:
@@ -247,6 +259,11 @@ def main(args: Args) -> dict:
         raise SystemExit(f"--bc-args {decoding}: the benchmark evaluates with the paper's decoding (every id drawn); "
                          "evaluate another decoding with bc_oat.py --greedy / --greedy-after on its run "
                          "directories (its results go to results-greedy*.json, beside the benchmark's)")
+    if any(f.split("=")[0] == "--num-exec" for f in shlex.split(args.bc_args)):
+        raise SystemExit("--bc-args --num-exec: pass --num-exec to the benchmark itself, which reads the results "
+                         "files that bc_oat writes for it")
+    if not 1 <= args.num_exec <= HORIZON:
+        raise SystemExit(f"--num-exec must lie in [1, {HORIZON}] (the actions of a chunk), got {args.num_exec}")
     if args.quick:
         args.demos_per_task = 2  # what bc_oat --quick generates, so the shared demo directories say so
     if args.out == "runs/benchmark_bc":
@@ -255,7 +272,7 @@ def main(args: Args) -> dict:
     runs = {m: [] for m in ordered(args.tokenizers)}
     for seed in args.seeds:  # seed-major: every method of a seed shares its demos, and a partial run is balanced
         for method in runs:
-            done = run_dir(args, method, seed) / "results.json"
+            done = results_file(args, method, seed)
             if not args.aggregate_only:
                 runs[method].append(run_one(args, method, seed))
             elif done.exists():
@@ -267,14 +284,15 @@ def main(args: Args) -> dict:
     machine = report.machine()
     command = "python recipes/benchmark_bc.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     kind = f"multimodal demos ({args.styles} expert styles)" if args.styles > 1 else "scripted-expert demos"
-    header = (f"Behaviour cloning on {args.suite} {args.tasks}, {args.demos_per_task} {kind} per task, seeds "
+    header = (f"Behaviour cloning on {args.suite} {args.tasks}, {args.demos_per_task} {kind} per task, "
+              f"{args.num_exec} of {HORIZON} actions executed per decision, seeds "
               f"{', '.join(map(str, args.seeds))}; `{command}`; {report.cpu_name(machine)}, AMX {machine['amx']}, "
               f"native bf16 {machine.get('native_bf16')}, {machine['cpus']} cores, {datetime.date.today().isoformat()}."
               " Intervals: 95%, bootstrap over "
               "seeds and episodes (success) or Student-t over seeds (MSE).")
     result = {"table": table, "paired": differences, "command": command, "machine": machine,
               "date": datetime.date.today().isoformat(),
-              "seeds": args.seeds, "styles": args.styles, "quick": args.quick}
+              "seeds": args.seeds, "styles": args.styles, "num_exec": args.num_exec, "quick": args.quick}
     text = markdown(table, header, differences)
     targets = [Path(args.out) / "results"] + ([Path(args.docs)] if args.docs else [])
     for base in targets:

@@ -197,6 +197,18 @@ def test_bc_oat_quick(bc_quick_run):
     assert set(other["success_by_prefix"]) == {"8"} and other["config"]["greedy_after"] == 1
     assert json.loads((out / "results.json").read_text())["success_by_prefix"] == results["success_by_prefix"]
     assert (out / "eval" / "k8-greedy-after1.json").exists() and (out / "results-greedy-after1.md").exists()
+    # so does another execution of the same decisions, and the agent file stays as trained
+    here("bc_oat", "--quick", "--out", str(out), "--demos-dir", str(out.parent / "demos"), "--prefixes", "8",
+         "--num-exec", "8")
+    shorter = json.loads((out / "results-exec8.json").read_text())
+    assert set(shorter["success_by_prefix"]) == {"8"} and shorter["config"]["num_exec"] == 8
+    decisions = {name: json.loads((out / "eval" / f"{name}.json").read_text())["decisions"]
+                 for name in ("k8", "k8-exec8")}
+    assert decisions["k8-exec8"] > decisions["k8"], decisions  # 48-step episodes: 6 decisions each, not 3
+    assert json.loads((out / "results.json").read_text())["success_by_prefix"] == results["success_by_prefix"]
+    from torchrl_oat.agent import load_agent
+
+    assert load_agent(out).num_exec == 16
 
 
 def test_bc_oat_trains_the_same_whether_it_generates_or_loads_its_demos(bc_quick_run, tmp_path):
@@ -460,12 +472,24 @@ def test_benchmark_bc_quick_end_to_end(bc_quick_run, tmp_path):
                   "0", "1", "2", "--out", str(out), "--demos-root", demos)
     summary = json.loads((out / "results.json").read_text())  # runs nothing; oatx has no finished run
     assert list(summary["table"]) == ["oat"] and summary["table"]["oat"]["seeds"] == [0, 1] and "== " not in partial
+    # another execution of the same decisions: the trained run is evaluated again, beside its default results
+    shorter = here("benchmark_bc", "--quick", "--tokenizers", "none", "--seeds", "0", "--num-exec", "8", "--out",
+                   str(out), "--demos-root", demos)
+    assert "--num-exec 8" in shorter and "8 of 32 actions executed per decision" in shorter
+    assert json.loads((out / "results.json").read_text())["num_exec"] == 8
+    exec8, default = (json.loads((out / "none-seed0" / name).read_text()) for name in ("results-exec8.json",
+                                                                                       "results.json"))
+    assert exec8["config"]["num_exec"] == 8 and default["config"]["num_exec"] == 16
+    assert exec8["train_seconds"] == default["train_seconds"], "nothing trained again"
 
 
 def test_benchmark_bc_rejects_unknown_methods(tmp_path):
     assert "unknown --tokenizers ['vq']" in refusal("benchmark_bc", "--tokenizers", "oat", "vq", "--out", str(tmp_path))
     assert "the benchmark evaluates with the paper's decoding" in refusal(
         "benchmark_bc", "--bc-args=--greedy-after 1", "--out", str(tmp_path))
+    assert "pass --num-exec to the benchmark itself" in refusal(
+        "benchmark_bc", "--bc-args=--num-exec 8", "--out", str(tmp_path))
+    assert "--num-exec must lie in [1, 32]" in refusal("benchmark_bc", "--num-exec", "0", "--out", str(tmp_path))
 
 
 def test_benchmark_bc_block_methods_run_after_their_plain_run(tmp_path):

@@ -101,6 +101,8 @@ of the smallest (MetaWorld MT4: 1.5, uniform; dm_control's scripted set: 17, bal
 
 HORIZON = 32
 """The default chunk length ``H`` (actions per window)."""
+NUM_EXEC = 16
+"""The default actions executed per decision, of the ``H`` of a chunk (the paper's 16 of 32)."""
 
 
 class DemoWindows:
