@@ -263,13 +263,13 @@ def main(args: Args) -> dict:
     # 4. closed-loop evaluation per prefix length, and latency at batch 1
     prefixes = (metrics.prefix_lengths_for(tok, args.prefixes) if tok is not None else []) or [None]
     exploration = ExplorationType.DETERMINISTIC if args.greedy else ExplorationType.RANDOM
-    decoding = "-greedy" if args.greedy else "" if args.greedy_after is None else f"-greedy-after{args.greedy_after}"
+    variant = "-greedy" if args.greedy else "" if args.greedy_after is None else f"-greedy-after{args.greedy_after}"
     if args.num_exec != NUM_EXEC:  # another execution of the same decisions: its own files, beside the default's
-        decoding += f"-exec{args.num_exec}"
+        variant += f"-exec{args.num_exec}"
     evals = {}
     for k in prefixes:
         name = str(k or (tok.num_tokens if tok is not None else "chunk"))
-        path = out / "eval" / f"k{name}{decoding}.json"
+        path = out / "eval" / f"k{name}{variant}.json"
         if path.exists():
             evals[name] = json.loads(path.read_text())
         else:
@@ -313,11 +313,11 @@ def main(args: Args) -> dict:
         "bf16": use_bf16(args.bf16, device),
         "ranks": distributed.world_size(),
     }
-    # another decoding of the same run reports beside the default one, never over it
-    path = out / f"results{decoding}.json"
+    # another decoding or execution of the same run reports beside the default one, never over it
+    path = out / f"results{variant}.json"
     report.write_json(path, results)
     report.write_text(path.with_suffix(".md"), report.results_table(results))
-    report.plot_success_latency(results, out / f"success_latency{decoding}.png")
+    report.plot_success_latency(results, out / f"success_latency{variant}.png")
     print(report.results_table(results))
     print(f"results -> {path} ({results['wall_s']:.0f} s)")
     distributed.shutdown()
