@@ -18,7 +18,7 @@ from torchrl_oat.tokenizers import (
     load_tokenizer,
 )
 from torchrl_oat.tokenizers.fsq import FSQ
-from torchrl_oat.tokenizers.oat import register_mask
+from torchrl_oat.tokenizers.oat import register_mask, saturation
 from torchrl_oat.tokenizers.oat_config import prefix_lengths, prefix_probabilities, step_weights
 
 KINDS = ["oat", "oatx", "quest", "faster", "bin", "fast"]
@@ -506,7 +506,9 @@ def test_configs_are_dataclasses_whose_defaults_are_the_cpu_defaults(tmp_path):
     tok.save(tmp_path / "t.pt")
     assert load_tokenizer(tmp_path / "t.pt").config == tok.config  # the config round-trips with the weights
     assert OATxTokenizer(norm, 32, width=32).config["nested_dropout"] is False
-    assert OATConfig(**OAT_REFERENCE).nested_warmup == 0.0
+    reference = OATConfig(**OAT_REFERENCE)
+    assert reference.nested_warmup == 0.0 and reference.saturation_penalty == 0.0
+    assert OATConfig().saturation_penalty == 1.0
     with pytest.raises(ValueError, match="has no config field 'depth'"):
         OATTokenizer(norm, 32, depth=3)
     with pytest.raises(ValueError, match="nested_loss must be one of"):
@@ -555,6 +557,24 @@ def test_nested_balance_weights_each_prefix_by_its_batch_error(monkeypatch):
     (err * weights).mean().backward()
     assert torch.allclose(grads[True], tok.decoder.head.weight.grad, atol=1e-6)
     assert not torch.allclose(grads[True], grads[False], atol=1e-4)
+
+
+def test_saturation_penalty_adds_its_weighted_term_and_pulls_latents_out_of_the_flat_tail(monkeypatch):
+    x = smooth_chunks(8, 32, 4)
+    plain, penalised = (make("oat", saturation_penalty=weight).train() for weight in (0.0, 2.0))
+    for tok in (plain, penalised):
+        monkeypatch.setattr(tok, "training_prefixes", lambda b: None)  # the full length alone: no draw
+        with torch.no_grad():
+            tok.to_latent.bias.fill_(3.0)  # every latent where tanh is flat
+    (loss_plain, _), (loss, info) = plain.loss(x), penalised.loss(x)
+    z = penalised.pre_latents(x)
+    assert saturation(z).item() > 0.5
+    assert loss.item() == pytest.approx(loss_plain.item() + 2.0 * saturation(z).item(), rel=1e-5)
+    assert info["mse"] == pytest.approx(loss_plain.item())  # the reported MSE leaves the penalty out
+    loss.backward()
+    assert (penalised.to_latent.bias.grad > 0).all()  # a descent step lowers the latents into the working range
+    with pytest.raises(ValueError, match="saturation_penalty"):
+        make("oat", saturation_penalty=-1.0)
 
 
 def test_nested_balance_exponent_sharpens_the_weights():

@@ -42,6 +42,22 @@ from torchrl_oat.tokenizers.oat_config import OATConfig, prefix_lengths, prefix_
 from torchrl_oat.transformer import Block, additive, ff_width, sincos
 
 
+SATURATION_START = 2.0
+"""Where FSQ's ``tanh`` bound turns flat: beyond ``|z| = 2`` its slope is at most 0.07, while every level is
+reached inside ``|z| <= 1.5``."""
+
+
+def saturation(z: torch.Tensor) -> torch.Tensor:
+    """Mean of ``relu(|z| - 2) ** 2`` over pre-bound latents ``z [*B, C]``: zero inside the bound's working
+    range, growing where the bound is flat and the codes stop receiving gradient.
+
+    Examples:
+        >>> saturation(torch.tensor([0.0, 1.9, -3.0, 4.0])).item()
+        1.25
+    """
+    return (z.float().abs() - SATURATION_START).clamp_min(0).square().mean()
+
+
 def register_mask(horizon: int, num_tokens: int) -> torch.Tensor:
     """``[H + K, H + K]`` boolean mask (True = may attend) of the OAT encoder.
 
@@ -85,6 +101,7 @@ class OATTokenizer(ChunkTokenizer):
         self.K, self.nested_dropout = num_tokens, cfg.nested_dropout
         self.nested_loss, self.nested_warmup, self.slot_masking = cfg.nested_loss, cfg.nested_warmup, cfg.slot_masking
         self.nested_encoder_grad, self.nested_balance = cfg.nested_encoder_grad, cfg.nested_balance
+        self.saturation_penalty = cfg.saturation_penalty
         self.progress = 1.0  # share of the training run done; set by the fit loop (a custom loop may leave it)
         self.fsq = FSQ(levels)
         D, d, C = self.action_dim, width, self.fsq.dim
@@ -121,6 +138,10 @@ class OATTokenizer(ChunkTokenizer):
     # -- model ---------------------------------------------------------------------------------------
     def latents(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Normalised chunk ``[B, H, D]`` → (FSQ codes ``[B, K, C]``, ids ``[B, K]``)."""
+        return self.fsq(self.pre_latents(x))
+
+    def pre_latents(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised chunk ``[B, H, D]`` → the registers' latents before FSQ's bound, ``[B, K, C]``."""
         B, H, _ = x.shape
         h = self.action_embed(x) + self.time_embed  # [B, H, d]
         h = torch.cat([h, self.registers.expand(B, -1, -1).to(h.dtype)], dim=1)  # [B, H + K, d]
@@ -128,8 +149,7 @@ class OATTokenizer(ChunkTokenizer):
         for block in first:
             h = block(h, mask=self.enc_mask)
         h = final(h, mask=self.enc_mask, last=self.K)  # [B, K, d]: only the registers' outputs are used
-        z = self.to_latent(self.enc_norm(h))  # [B, K, C]
-        return self.fsq(z)
+        return self.to_latent(self.enc_norm(h))  # [B, K, C]
 
     def reconstruct(self, codes: torch.Tensor, keep: torch.Tensor | None = None,
                     first: torch.Tensor | None = None) -> torch.Tensor:
@@ -170,7 +190,9 @@ class OATTokenizer(ChunkTokenizer):
 
     def loss(self, x: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss on a normalised batch ``[B, H, D]``: MSE of the nested-dropout reconstructions."""
-        codes, _ = self.latents(x)
+        z = self.pre_latents(x)
+        codes, _ = self.fsq(z)
+        penalty = self.saturation_penalty * saturation(z) if self.saturation_penalty else 0.0
         keep = self.training_prefixes(x.shape[0])  # [P, B] or None
         if keep is None:
             loss = self.squared_error(self.reconstruct(codes), x).mean()
@@ -185,8 +207,8 @@ class OATTokenizer(ChunkTokenizer):
             loss = err.mean()
             if self.nested_balance:
                 loss = (err * self.balance_weights(err.detach(), keep)).mean()
-            return loss, {"mse": err.mean().item()}
-        return loss, {"mse": loss.item()}
+            return loss + penalty, {"mse": err.mean().item()}
+        return loss + penalty, {"mse": loss.item()}
 
     def squared_error(self, recon: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """Per-element squared error ``[N, H, D]`` of a reconstruction against its target, each step weighted by

@@ -24,6 +24,7 @@ balance 2):
 
 Apart from the order, ``loss_steps`` and ``tail_weight`` weigh the chunk's steps: a closed loop executes only
 the first ``num_exec`` actions of each chunk before it re-plans, so the loss can spend less on the rest.
+``saturation_penalty`` (OAT× too) keeps the latents where FSQ's bound still passes gradient.
 """
 
 from __future__ import annotations
@@ -123,6 +124,12 @@ class OATConfig:
     length ``k`` contributes the same relative improvement (the gradient of ``Σ_k share_k log mse_k``, at the
     plain loss's scale); above 1 the longer prefixes, whose errors are smaller, weigh more still. γ = 2 trades a
     2.5x higher k = 1 MSE for a ~2x lower full-length one at the CPU budget (docs/tokenizers.md)."""
+    saturation_penalty: float = 1.0
+    """Weight of :func:`~torchrl_oat.tokenizers.oat.saturation` on the registers' pre-quantisation latents
+    (0: none, the reference). Keeps them out of the flat tails of FSQ's ``tanh`` bound: early in training the
+    zero-initialised head can push the whole batch's latents there together, every chunk then gets the same code,
+    the gradient through the bound vanishes, and the run stalls for hundreds of steps (some seeds end 3x worse).
+    With 1.0 six seeds end within 1.2x of each other at k = 8 (docs/tokenizers.md)."""
     loss_steps: int | None = None
     """The first ``loss_steps`` of the ``H`` actions (the part an env executes, e.g. 16 of 32) weigh 1 in the
     reconstruction loss and the others ``tail_weight``, the weights scaled to a mean of 1; ``None``: every step
@@ -151,6 +158,9 @@ class OATConfig:
             raise ValueError(f"nested_balance must be >= 0, got {self.nested_balance}")
         if self.slot_masking not in SLOT_MASKINGS:
             raise ValueError(f"slot_masking must be one of {SLOT_MASKINGS}, got {self.slot_masking!r}")
+        object.__setattr__(self, "saturation_penalty", float(self.saturation_penalty))
+        if self.saturation_penalty < 0:
+            raise ValueError(f"saturation_penalty must be >= 0, got {self.saturation_penalty}")
         if self.loss_steps is not None and self.loss_steps < 1:
             raise ValueError(f"loss_steps must be >= 1 (or None: every step), got {self.loss_steps}")
         object.__setattr__(self, "tail_weight", float(self.tail_weight))
@@ -160,7 +170,7 @@ class OATConfig:
 
 OAT_REFERENCE: dict[str, object] = {"nested_mode": "pow2", "nested_power": 0.0, "nested_loss": "one",
                                     "nested_encoder_grad": 1.0, "slot_masking": "token", "nested_warmup": 0.0,
-                                    "prefix_queries": False, "nested_balance": 0.0}
+                                    "prefix_queries": False, "nested_balance": 0.0, "saturation_penalty": 0.0}
 """The OAT reference's nested-dropout objective (one prefix per sample, k uniform over {1, 2, 4, 8}, from the
 first step), kept by name so the paper's setting stays reproducible: ``OATConfig(**OAT_REFERENCE)``."""
 
