@@ -41,7 +41,6 @@ from torchrl_oat.tokenizers.fsq import FSQ
 from torchrl_oat.tokenizers.oat_config import OATConfig, prefix_lengths, prefix_probabilities, step_weights
 from torchrl_oat.transformer import Block, additive, ff_width, sincos
 
-
 SATURATION_START = 2.0
 """Where FSQ's ``tanh`` bound turns flat: beyond ``|z| = 2`` its slope is at most 0.07, while every level is
 reached inside ``|z| <= 1.5``."""
