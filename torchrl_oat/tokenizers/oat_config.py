@@ -129,7 +129,7 @@ class OATConfig:
     (0: none, the reference). Keeps them out of the flat tails of FSQ's ``tanh`` bound: early in training the
     zero-initialised head can push the whole batch's latents there together, every chunk then gets the same code,
     the gradient through the bound vanishes, and the run stalls for hundreds of steps (some seeds end 3x worse).
-    With 1.0 six seeds end within 1.2x of each other at k = 8 (docs/tokenizers.md)."""
+    With 1.0 six seeds' k = 8 MSE spread 1.5x instead of 5.3x (docs/tokenizers.md)."""
     loss_steps: int | None = None
     """The first ``loss_steps`` of the ``H`` actions (the part an env executes, e.g. 16 of 32) weigh 1 in the
     reconstruction loss and the others ``tail_weight``, the weights scaled to a mean of 1; ``None``: every step
@@ -172,7 +172,8 @@ OAT_REFERENCE: dict[str, object] = {"nested_mode": "pow2", "nested_power": 0.0, 
                                     "nested_encoder_grad": 1.0, "slot_masking": "token", "nested_warmup": 0.0,
                                     "prefix_queries": False, "nested_balance": 0.0, "saturation_penalty": 0.0}
 """The OAT reference's nested-dropout objective (one prefix per sample, k uniform over {1, 2, 4, 8}, from the
-first step), kept by name so the paper's setting stays reproducible: ``OATConfig(**OAT_REFERENCE)``."""
+first step; no saturation penalty), kept by name so the paper's setting stays reproducible:
+``OATConfig(**OAT_REFERENCE)``."""
 
 
 __all__ = ["NESTED_LOSSES", "NESTED_MODES", "OAT_REFERENCE", "SLOT_MASKINGS", "OATConfig", "prefix_lengths",
