@@ -188,7 +188,8 @@ class OATTokenizer(ChunkTokenizer):
         return self.prefix_choices[:, None].expand(-1, batch)  # "all"
 
     def loss(self, x: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        """Training loss on a normalised batch ``[B, H, D]``: MSE of the nested-dropout reconstructions."""
+        """Training loss on a normalised batch ``[B, H, D]``: MSE of the nested-dropout reconstructions, plus the
+        saturation penalty on the latents (the reported ``mse`` is the reconstruction's alone)."""
         z = self.pre_latents(x)
         codes, _ = self.fsq(z)
         penalty = self.saturation_penalty * saturation(z) if self.saturation_penalty else 0.0
