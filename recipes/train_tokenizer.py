@@ -44,6 +44,9 @@ class Args:
     """Tokenizer config overrides, ``field=value,...`` (e.g. ``patch_steps=8,levels=3``)."""
     steps: int | None = None
     """Training steps (default: the kind's CPU-sized default)."""
+    train_fields: str = ""
+    """Training overrides, ``field=value,...`` of :class:`~torchrl_oat.training.TrainConfig` (e.g.
+    ``lr=1e-3,warmup=100``); the kind's defaults otherwise."""
     horizon: int = HORIZON
     """Chunk length H."""
     num_exec: int = 16
@@ -71,12 +74,16 @@ def main(args: Args) -> None:
         device = distributed.init(args.device)
     except ValueError as err:
         raise SystemExit(f"--device: {err}") from None
+    try:
+        overrides = {"bf16": args.bf16} | parse_fields(args.train_fields) | (
+            {"steps": args.steps} if args.steps else {}) | ({"steps": 20, "warmup": 5} if args.quick else {})
+        cfg = train_config(args.tokenizer, **overrides)
+    except (TypeError, ValueError) as err:
+        raise SystemExit(f"--train-fields: {err}") from None
     torch.manual_seed(args.seed)
     out = Path(args.out)
     windows = DemoWindows(load_demos(args.demos), horizon=args.horizon, seed=args.seed,
                           balance_tasks=args.balance_tasks)
-    overrides = {"bf16": args.bf16} | ({"steps": args.steps} if args.steps else {}) | (
-        {"steps": 20, "warmup": 5} if args.quick else {})
     model = {"width": 32, "encoder_depth": 1, "decoder_depth": 1} if args.quick and args.tokenizer in (
         "oat", "oatx", "quest", "faster") else {}
     try:
@@ -86,7 +93,7 @@ def main(args: Args) -> None:
     logger = CSVLogger(exp_name=out.stem, log_dir=str(out.parent / "logs")) if distributed.is_main() else None
     checkpoint = out.with_name(out.name + ".ckpt")
     tick = time.perf_counter() - (checkpoint_seconds(checkpoint) if args.resume else 0.0)
-    tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),
+    tok = train_tokenizer(args.tokenizer, windows, cfg=cfg,
                           checkpoint=checkpoint, resume=args.resume, logger=logger, device=device, **model)
     seconds = time.perf_counter() - tick
     if distributed.is_main():

@@ -105,6 +105,7 @@ def tokenizer_files(mw_demos_dir, tmp_path_factory):
     for kind in ("oat", "oatx", "quest", "faster", "bin", "fast"):
         path = out / f"{kind}.pt"
         flags = ("--tokenizer", kind, "--demos", str(mw_demos_dir), "--out", str(path), "--quick")
+        flags += ("--train-fields", "lr=1e-3,warmup=2") if kind == "quest" else ()
         printed = cli("recipes/train_tokenizer.py", *flags) if kind == "oat" else here("train_tokenizer", *flags)
         assert f"{kind}: K=" in printed and "validation MSE by prefix: k=" in printed and path.exists()
         assert "on the first 16 actions: k=" in printed
@@ -114,6 +115,13 @@ def tokenizer_files(mw_demos_dir, tmp_path_factory):
         assert all(v >= 0 for v in summary["val_mse_by_prefix"].values())
         if kind == "oat":
             assert list(summary["val_mse_by_prefix"]) == ["1", "2", "4", "8"]
+        if kind == "quest":  # the training overrides are applied and recorded; --quick keeps its short run
+            assert summary["overrides"] | {"lr": 1e-3, "steps": 20} == summary["overrides"]
+            lr = (path.parent / "logs" / "quest" / "scalars" / "tokenizer_quest" / "lr.csv").read_text().split()
+            from torchrl_oat.training import TrainConfig
+
+            end = 1e-3 * TrainConfig().min_lr_ratio  # where the schedule ends, from the lr given
+            assert float(lr[-1].split(",")[-1]) == pytest.approx(end)
         files.append(path)
     return files
 
@@ -121,6 +129,11 @@ def tokenizer_files(mw_demos_dir, tmp_path_factory):
 def test_train_tokenizer_refuses_an_executed_part_longer_than_the_chunk(tmp_path):
     flags = ("--demos", str(tmp_path / "none"), "--out", str(tmp_path / "t.pt"), "--horizon", "16", "--num-exec", "17")
     assert "--num-exec must lie in [1, --horizon 16], got 17" in refusal("train_tokenizer", *flags)
+
+
+def test_train_tokenizer_refuses_an_unknown_training_field(tmp_path):
+    flags = ("--demos", str(tmp_path / "none"), "--out", str(tmp_path / "t.pt"), "--train-fields", "lrr=1e-3")
+    assert "--train-fields" in (said := refusal("train_tokenizer", *flags)) and "lrr" in said
 
 
 def test_train_tokenizer_recipe_writes_loadable_files_and_logs(tokenizer_files):

@@ -17,8 +17,8 @@ from torchrl_oat.tokenizers import (
     QueSTTokenizer,
     load_tokenizer,
 )
-from torchrl_oat.tokenizers.fsq import FSQ
-from torchrl_oat.tokenizers.oat import register_mask, saturation
+from torchrl_oat.tokenizers.fsq import FSQ, saturation
+from torchrl_oat.tokenizers.oat import register_mask
 from torchrl_oat.tokenizers.oat_config import prefix_lengths, prefix_probabilities, step_weights
 
 KINDS = ["oat", "oatx", "quest", "faster", "bin", "fast"]
@@ -35,7 +35,7 @@ def make(kind, horizon=32, dim=4, num_tokens=8, **config):
     if kind in ("oat", "oatx", "quest"):
         small = dict(width=32, heads=2, encoder_depth=1, decoder_depth=1)
         if kind == "quest":
-            tok = QueSTTokenizer(norm, horizon, **small)
+            tok = QueSTTokenizer(norm, horizon, **(small | config))
         else:
             tok = REGISTRY[kind](norm, horizon, num_tokens=num_tokens, **(small | config))
         with torch.no_grad():  # leave the zero-initialised heads: an untrained model would decode zeros
@@ -559,22 +559,26 @@ def test_nested_balance_weights_each_prefix_by_its_batch_error(monkeypatch):
     assert not torch.allclose(grads[True], grads[False], atol=1e-4)
 
 
-def test_saturation_penalty_adds_its_weighted_term_and_pulls_latents_out_of_the_flat_tail(monkeypatch):
+@pytest.mark.parametrize(("kind", "head", "metric"), [("oat", "to_latent", "mse"), ("quest", "project_in", "l1")])
+def test_saturation_penalty_adds_its_weighted_term_and_pulls_latents_out_of_the_flat_tail(kind, head, metric,
+                                                                                        monkeypatch):
     x = smooth_chunks(8, 32, 4)
-    plain, penalised = (make("oat", saturation_penalty=weight).train() for weight in (0.0, 2.0))
+    plain, penalised = (make(kind, saturation_penalty=weight).train() for weight in (0.0, 2.0))
     for tok in (plain, penalised):
-        monkeypatch.setattr(tok, "training_prefixes", lambda b: None)  # the full length alone: no draw
+        if kind == "oat":
+            monkeypatch.setattr(tok, "training_prefixes", lambda b: None)  # the full length alone: no draw
         with torch.no_grad():
-            tok.to_latent.bias.fill_(3.0)  # every latent where tanh is flat
+            getattr(tok, head).bias.fill_(3.0)  # every latent where tanh is flat
     (loss_plain, _), (loss, info) = plain.loss(x), penalised.loss(x)
     z = penalised.pre_latents(x)
     assert saturation(z).item() > 0.5
     assert loss.item() == pytest.approx(loss_plain.item() + 2.0 * saturation(z).item(), rel=1e-5)
-    assert info["mse"] == pytest.approx(loss_plain.item())  # the reported MSE leaves the penalty out
+    assert info[metric] == pytest.approx(loss_plain.item())  # the reported error leaves the penalty out
     loss.backward()
-    assert (penalised.to_latent.bias.grad > 0).all()  # a descent step lowers the latents into the working range
+    assert (getattr(penalised, head).bias.grad > 0).all()  # a descent step lowers the latents into the working range
     with pytest.raises(ValueError, match="saturation_penalty"):
-        make("oat", saturation_penalty=-1.0)
+        make(kind, saturation_penalty=-1.0)
+    assert make(kind).saturation_penalty == 1.0  # on by default
 
 
 def test_nested_balance_exponent_sharpens_the_weights():

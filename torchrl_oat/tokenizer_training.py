@@ -27,7 +27,7 @@ from torchrl_oat.windows import DemoWindows
 TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
     "oat": {"steps": 3600, "lr": 3e-3, "warmup": 50},  # a 2-layer decoder: 1.6x the steps of 4 layers per minute
     "oatx": {"steps": 3600, "lr": 3e-3, "warmup": 50},
-    "quest": {"steps": 2400, "lr": 3e-3, "warmup": 50, "weight_decay": 1e-4},
+    "quest": {"steps": 2400, "lr": 1e-3, "warmup": 50, "weight_decay": 1e-4},  # 3e-3: 2.8x the MSE (stalls)
     "faster": {"steps": 2400, "lr": 3e-3, "warmup": 50},
 }
 BATCH_SIZE = 64

@@ -26,6 +26,25 @@ import torch
 from torch import nn
 from vector_quantize_pytorch import FSQ as _LibFSQ
 
+SATURATION_START = 2.0
+"""Where FSQ's ``tanh`` bound turns flat: beyond ``|z| = 2`` its slope is at most 0.07, while every level is
+reached inside ``|z| <= 1.5``."""
+
+
+def saturation(z: torch.Tensor) -> torch.Tensor:
+    """Mean of ``relu(|z| - 2) ** 2`` over pre-bound latents ``z [*B, C]``: zero inside the bound's working
+    range, growing where the bound is flat and the codes stop receiving gradient.
+
+    A tokenizer adds ``λ · saturation(z)`` to its loss (``saturation_penalty``): early in training a head can
+    push the whole batch's latents into the tails together, every input then gets the same code and the gradient
+    through the bound vanishes.
+
+    Examples:
+        >>> saturation(torch.tensor([0.0, 1.9, -3.0, 4.0])).item()
+        1.25
+    """
+    return (z.float().abs() - SATURATION_START).clamp_min(0).square().mean()
+
 
 class FSQ(nn.Module):
     """FSQ over the last dim ``C = len(levels)``; no projections (the caller owns them).

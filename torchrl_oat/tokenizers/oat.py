@@ -37,24 +37,9 @@ from torchrl_oat.config import make_config
 from torchrl_oat.keys import PAD
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import ChunkTokenizer
-from torchrl_oat.tokenizers.fsq import FSQ
+from torchrl_oat.tokenizers.fsq import FSQ, saturation
 from torchrl_oat.tokenizers.oat_config import OATConfig, prefix_lengths, prefix_probabilities, step_weights
 from torchrl_oat.transformer import Block, additive, ff_width, sincos
-
-SATURATION_START = 2.0
-"""Where FSQ's ``tanh`` bound turns flat: beyond ``|z| = 2`` its slope is at most 0.07, while every level is
-reached inside ``|z| <= 1.5``."""
-
-
-def saturation(z: torch.Tensor) -> torch.Tensor:
-    """Mean of ``relu(|z| - 2) ** 2`` over pre-bound latents ``z [*B, C]``: zero inside the bound's working
-    range, growing where the bound is flat and the codes stop receiving gradient.
-
-    Examples:
-        >>> saturation(torch.tensor([0.0, 1.9, -3.0, 4.0])).item()
-        1.25
-    """
-    return (z.float().abs() - SATURATION_START).clamp_min(0).square().mean()
 
 
 def register_mask(horizon: int, num_tokens: int) -> torch.Tensor:

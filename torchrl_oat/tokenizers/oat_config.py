@@ -125,7 +125,7 @@ class OATConfig:
     plain loss's scale); above 1 the longer prefixes, whose errors are smaller, weigh more still. γ = 2 trades a
     2.5x higher k = 1 MSE for a ~2x lower full-length one at the CPU budget (docs/tokenizers.md)."""
     saturation_penalty: float = 1.0
-    """Weight of :func:`~torchrl_oat.tokenizers.oat.saturation` on the registers' pre-quantisation latents
+    """Weight of :func:`~torchrl_oat.tokenizers.fsq.saturation` on the registers' pre-quantisation latents
     (0: none, the reference). Keeps them out of the flat tails of FSQ's ``tanh`` bound: early in training the
     zero-initialised head can push the whole batch's latents there together, every chunk then gets the same code,
     the gradient through the bound vanishes, and the run stalls for hundreds of steps (some seeds end 3x worse).

@@ -4,7 +4,8 @@ Encoder: linear embedding of each action step, causal 1-D convolutions (kernels 
 ``[2, 2, 1]``: 32 steps → 8 tokens; GroupNorm(8) + Mish after each), sin/cos positions, causal transformer
 layers, projection to the FSQ latent. Decoder: the codes projected back to width ``d`` and the shared
 :class:`~torchrl_oat.chunk_decoder.ChunkDecoder` (``H`` causal time queries cross-attending to them).
-L1 loss. Not prefix-decodable: a decode needs all ``K`` ids.
+L1 loss (plus, by default, a penalty that keeps the latents out of the flat tails of FSQ's bound). Not
+prefix-decodable: a decode needs all ``K`` ids.
 
 Examples:
     >>> import torch
@@ -26,7 +27,7 @@ from torchrl_oat.chunk_decoder import ChunkDecoder
 from torchrl_oat.config import make_config
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import ChunkTokenizer
-from torchrl_oat.tokenizers.fsq import FSQ
+from torchrl_oat.tokenizers.fsq import FSQ, saturation
 from torchrl_oat.transformer import Block, additive, causal_mask, ff_width, sincos
 
 
@@ -67,10 +68,18 @@ class QueSTConfig:
     """Attention heads."""
     dropout: float = 0.0
     """Dropout rate."""
+    saturation_penalty: float = 1.0
+    """Weight of :func:`~torchrl_oat.tokenizers.fsq.saturation` on the latents before FSQ's bound (0: none, as in
+    QueST's paper). At a peak lr of 3e-3 most latents land in the bound's flat tails within 50 steps without it
+    and the codes stay collapsed for hundreds of steps; at the default 1e-3 it changes nothing measurable and
+    guards a higher lr (docs/tokenizers.md)."""
 
     def __post_init__(self):
         for name in ("levels", "kernels", "strides"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
+        object.__setattr__(self, "saturation_penalty", float(self.saturation_penalty))
+        if self.saturation_penalty < 0:
+            raise ValueError(f"saturation_penalty must be >= 0, got {self.saturation_penalty}")
         if len(self.kernels) != len(self.strides):
             raise ValueError(f"kernels and strides differ in length: {list(self.kernels)}, {list(self.strides)}")
 
@@ -100,6 +109,7 @@ class QueSTTokenizer(ChunkTokenizer):
         for s in strides:
             length = (length - 1) // s + 1
         self.K = length
+        self.saturation_penalty = cfg.saturation_penalty
         d = width
         self.fsq = FSQ(levels)
         self.embed = nn.Linear(self.action_dim, d)
@@ -122,10 +132,14 @@ class QueSTTokenizer(ChunkTokenizer):
 
     def latents(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Normalised chunk ``[B, H, D]`` → (codes ``[B, K, C]``, ids ``[B, K]``)."""
+        return self.fsq(self.pre_latents(x))
+
+    def pre_latents(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised chunk ``[B, H, D]`` → the latents before FSQ's bound, ``[B, K, C]``."""
         h = self.convs(self.embed(x).transpose(1, 2)).transpose(1, 2) + self.pos  # [B, K, d]
         for block in self.encoder:
             h = block(h, mask=self.mask)
-        return self.fsq(self.project_in(self.enc_norm(h)))
+        return self.project_in(self.enc_norm(h))
 
     def reconstruct(self, codes: torch.Tensor, first: torch.Tensor | None = None) -> torch.Tensor:
         """Codes ``[B, K, C]`` → normalised chunk ``[B, H, D]`` (``first``: the decoder's
@@ -133,10 +147,13 @@ class QueSTTokenizer(ChunkTokenizer):
         return self.decoder(self.project_out(codes), first=first)
 
     def loss(self, x: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        """L1 reconstruction loss on a normalised batch ``[B, H, D]``."""
-        codes, _ = self.latents(x)
-        loss = F.l1_loss(self.reconstruct(codes).float(), x)
-        return loss, {"l1": loss.item()}
+        """L1 reconstruction loss on a normalised batch ``[B, H, D]``, plus the saturation penalty on the latents
+        (the reported ``l1`` is the reconstruction's alone)."""
+        z = self.pre_latents(x)
+        codes, _ = self.fsq(z)
+        l1 = F.l1_loss(self.reconstruct(codes).float(), x)
+        loss = l1 + self.saturation_penalty * saturation(z) if self.saturation_penalty else l1
+        return loss, {"l1": l1.item()}
 
     def _encode(self, x: torch.Tensor) -> torch.Tensor:
         return self.latents(x)[1]
