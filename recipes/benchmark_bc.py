@@ -227,7 +227,10 @@ def markdown(table: dict, header: str, differences: dict | None = None) -> str:
 def plot(table: dict, path: Path) -> None:
     """Success against k with 95% intervals per tokenizer; the continuous baselines and the expert as lines."""
     fig, ax = report.subplots(figsize=(6, 3.8))
-    ks = sorted({int(k) for e in table.values() for k in e["by_k"] if k.isdigit()})
+    ks = []
+    for k in sorted({int(k) for e in table.values() for k in e["by_k"] if k.isdigit()}):
+        if not ks or k >= 1.25 * ks[-1]:  # a label per tick that has room on the log axis (FAST's 117 by Bin's 128)
+            ks.append(k)
     for i, (method, entry) in enumerate(table.items()):
         rows = entry["by_k"]
         s = [rows[k]["success"] for k in rows]
