@@ -152,8 +152,8 @@ class QueSTTokenizer(ChunkTokenizer):
         z = self.pre_latents(x)
         codes, _ = self.fsq(z)
         l1 = F.l1_loss(self.reconstruct(codes).float(), x)
-        loss = l1 + self.saturation_penalty * saturation(z) if self.saturation_penalty else l1
-        return loss, {"l1": l1.item()}
+        penalty = self.saturation_penalty * saturation(z) if self.saturation_penalty else 0.0
+        return l1 + penalty, {"l1": l1.item()}
 
     def _encode(self, x: torch.Tensor) -> torch.Tensor:
         return self.latents(x)[1]
