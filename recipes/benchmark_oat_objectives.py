@@ -32,7 +32,7 @@ from torchrl_oat.config import parse_fields
 from torchrl_oat.demos import ensure_demos
 from torchrl_oat.device import use_bf16
 from torchrl_oat.normalize import ActionNormalizer
-from torchrl_oat.tokenizer_training import BATCH_SIZE, suite_fields, train_config, train_tokenizer
+from torchrl_oat.tokenizer_training import default_batch, suite_fields, train_config, train_tokenizer
 from torchrl_oat.tokenizers.factory import build_tokenizer
 from torchrl_oat.tokenizers.oat_config import OAT_REFERENCE
 from torchrl_oat.training import TrainConfig
@@ -84,7 +84,7 @@ def run_one(name: str, model: dict, train: dict, windows: DemoWindows, steps: in
     another seed's validation set."""
     kind = model.pop("kind", "oat")
     train = dict(train)
-    batch = train.pop("batch_size", BATCH_SIZE)
+    batch = train.pop("batch_size", default_batch(kind))
     start = time.perf_counter()
     tok = train_tokenizer(kind, windows, cfg=train_config(kind, **{**train, "steps": steps, "progress": False}),
                           batch_size=batch, **model)
@@ -109,7 +109,7 @@ def step_costs(specs: list[tuple[str, dict, dict]], windows: DemoWindows, rounds
         kind = model.get("kind", "oat")
         fields = suite_fields(kind, windows.suite) | {k: v for k, v in model.items() if k != "kind"}
         probes[name] = build_tokenizer(kind, norm, windows.horizon, **fields)
-        batches[name] = train.get("batch_size", BATCH_SIZE)
+        batches[name] = train.get("batch_size", default_batch(kind))
     x = norm.normalize(windows.train[keys.ACTION_CHUNK_KEY][:max(batches.values())])
     times = {name: [] for name in probes}
     for _ in range(rounds):

@@ -26,7 +26,7 @@ from torchrl_oat import distributed, keys, metrics, report
 from torchrl_oat.config import parse_fields
 from torchrl_oat.demos import load_demos
 from torchrl_oat.device import module_device
-from torchrl_oat.tokenizer_training import train_config, train_tokenizer
+from torchrl_oat.tokenizer_training import default_batch, train_config, train_tokenizer
 from torchrl_oat.tokenizers.factory import KINDS
 from torchrl_oat.training import checkpoint_seconds
 from torchrl_oat.windows import HORIZON, DemoWindows
@@ -44,6 +44,8 @@ class Args:
     """Tokenizer config overrides, ``field=value,...`` (e.g. ``patch_steps=8,levels=3``)."""
     steps: int | None = None
     """Training steps (default: the kind's CPU-sized default)."""
+    batch_size: int | None = None
+    """Chunks per training step (default: the kind's; 64, FASTER 256)."""
     train_fields: str = ""
     """Training overrides, ``field=value,...`` of :class:`~torchrl_oat.training.TrainConfig` (e.g.
     ``lr=1e-3,warmup=100``); the kind's defaults otherwise."""
@@ -68,6 +70,8 @@ class Args:
 def main(args: Args) -> None:
     if args.tokenizer not in KINDS:
         raise SystemExit(f"--tokenizer must be one of {', '.join(KINDS)}, got {args.tokenizer!r}")
+    if args.batch_size is not None and args.batch_size < 1:
+        raise SystemExit(f"--batch-size must be >= 1, got {args.batch_size}")
     if not 1 <= args.num_exec <= args.horizon:
         raise SystemExit(f"--num-exec must lie in [1, --horizon {args.horizon}], got {args.num_exec}")
     try:
@@ -93,7 +97,8 @@ def main(args: Args) -> None:
     logger = CSVLogger(exp_name=out.stem, log_dir=str(out.parent / "logs")) if distributed.is_main() else None
     checkpoint = out.with_name(out.name + ".ckpt")
     tick = time.perf_counter() - (checkpoint_seconds(checkpoint) if args.resume else 0.0)
-    tok = train_tokenizer(args.tokenizer, windows, cfg=cfg,
+    batch_size = args.batch_size or default_batch(args.tokenizer)
+    tok = train_tokenizer(args.tokenizer, windows, cfg=cfg, batch_size=batch_size,
                           checkpoint=checkpoint, resume=args.resume, logger=logger, device=device, **model)
     seconds = time.perf_counter() - tick
     if distributed.is_main():
@@ -107,7 +112,8 @@ def main(args: Args) -> None:
         print(f"  on the first {args.num_exec} actions: " + metrics.format_by_prefix(executed))
         report.write_json(out.with_suffix(".json"), {
             "kind": tok.kind, "num_tokens": tok.num_tokens, "vocab_size": tok.vocab_size, "seed": args.seed,
-            "demos": args.demos, "fields": model, "overrides": overrides, "train_seconds": seconds,
+            "demos": args.demos, "fields": model, "overrides": overrides,
+            "batch_size": batch_size if tok.learned else None, "train_seconds": seconds,
             "val_windows": int(val.shape[0]), "val_mse_by_prefix": mse,
             "num_exec": args.num_exec, "val_executed_mse_by_prefix": executed, "machine": report.machine()})
     distributed.shutdown()

@@ -136,3 +136,26 @@ def test_encoding_in_training_mode_drops_no_level_and_leaves_the_codebooks():
         assert ids.min() >= 0
     assert all(torch.equal(a, layer.codebook) for a, layer in zip(before, tok.rvq.layers, strict=True))
     assert tok.training and tok.rvq.training
+
+
+def test_faster_trains_at_its_own_batch_size_unless_told(mw_demos, monkeypatch):
+    """FASTER's step is bound by per-op overhead at batch 64: its default batch is 256, the others keep 64, and an
+    explicit batch size wins."""
+    from torchrl_oat.tokenizer_training import BATCH_SIZE, default_batch, train_tokenizer
+    from torchrl_oat.training import TrainConfig
+    from torchrl_oat.windows import DemoWindows
+
+    windows, asked = DemoWindows(mw_demos), []
+    buffer = DemoWindows.buffer
+
+    def spy(self, split="train", *, batch_size=256, **kwargs):
+        asked.append(batch_size)
+        return buffer(self, split, batch_size=batch_size, **kwargs)
+
+    monkeypatch.setattr(DemoWindows, "buffer", spy)
+    cfg = TrainConfig(steps=1, warmup=1, progress=False, bf16=False)
+    small = {"width": 32, "heads": 2, "encoder_depth": 1, "decoder_depth": 1, "codebook_size": 64}
+    train_tokenizer("faster", windows, cfg=cfg, **small)
+    train_tokenizer("faster", windows, cfg=cfg, batch_size=32, **small)
+    train_tokenizer("oat", windows, cfg=cfg, width=32, encoder_depth=1, decoder_depth=1)
+    assert asked == [256, 32, BATCH_SIZE] and default_batch("faster") == 256 and default_batch("quest") == BATCH_SIZE

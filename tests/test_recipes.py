@@ -112,6 +112,7 @@ def tokenizer_files(mw_demos_dir, tmp_path_factory):
         summary = json.loads(path.with_suffix(".json").read_text())  # what was printed, kept beside the file
         assert summary["val_executed_mse_by_prefix"].keys() == summary["val_mse_by_prefix"].keys()
         assert summary["kind"] == kind and summary["val_windows"] > 0 and summary["train_seconds"] >= 0
+        assert summary["batch_size"] == ({"faster": 256, "bin": None, "fast": None}.get(kind, 64))
         assert all(v >= 0 for v in summary["val_mse_by_prefix"].values())
         if kind == "oat":
             assert list(summary["val_mse_by_prefix"]) == ["1", "2", "4", "8"]
@@ -134,6 +135,11 @@ def test_train_tokenizer_refuses_an_executed_part_longer_than_the_chunk(tmp_path
 def test_train_tokenizer_refuses_an_unknown_training_field(tmp_path):
     flags = ("--demos", str(tmp_path / "none"), "--out", str(tmp_path / "t.pt"), "--train-fields", "lrr=1e-3")
     assert "--train-fields" in (said := refusal("train_tokenizer", *flags)) and "lrr" in said
+
+
+def test_train_tokenizer_refuses_a_batch_size_below_one(tmp_path):
+    flags = ("--demos", str(tmp_path / "none"), "--out", str(tmp_path / "t.pt"), "--batch-size", "0")
+    assert "--batch-size must be >= 1, got 0" in refusal("train_tokenizer", *flags)
 
 
 def test_train_tokenizer_recipe_writes_loadable_files_and_logs(tokenizer_files):

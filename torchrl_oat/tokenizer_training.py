@@ -28,9 +28,18 @@ TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
     "oat": {"steps": 3600, "lr": 3e-3, "warmup": 50},  # a 2-layer decoder: 1.6x the steps of 4 layers per minute
     "oatx": {"steps": 3600, "lr": 3e-3, "warmup": 50},
     "quest": {"steps": 2400, "lr": 1e-3, "warmup": 50, "weight_decay": 1e-4},  # 3e-3: 2.8x the MSE (stalls)
-    "faster": {"steps": 2400, "lr": 3e-3, "warmup": 50},
+    "faster": {"steps": 3200, "lr": 3e-3, "warmup": 50},  # at batch 256: OAT's wall time
 }
 BATCH_SIZE = 64
+BATCH_SIZES: dict[str, int] = {"faster": 256}
+"""Chunks per step where a kind's default differs from :data:`BATCH_SIZE`: FASTER's encoder sees 4 patches, not
+32 steps and 8 registers, so its step at batch 64 is bound by per-op overhead (4x the batch costs 2.1x the time),
+where OAT's is bound by arithmetic (4x the batch, 3.6x the time)."""
+
+
+def default_batch(kind: str) -> int:
+    """The default chunks per training step of ``kind``."""
+    return BATCH_SIZES.get(kind, BATCH_SIZE)
 
 
 def train_config(kind: str, **overrides) -> TrainConfig:
@@ -57,7 +66,7 @@ def train_tokenizer(
     windows: DemoWindows,
     *,
     cfg: TrainConfig | None = None,
-    batch_size: int = BATCH_SIZE,
+    batch_size: int | None = None,
     checkpoint: str | os.PathLike | None = None,
     resume: bool = False,
     logger=None,
@@ -72,7 +81,8 @@ def train_tokenizer(
         kind: one of ``KINDS``.
         windows: the demo windows (``windows.horizon`` is the chunk length ``H``).
         cfg: training hyper-parameters (default :func:`train_config`).
-        batch_size: chunks per training step (over all ranks of a ``torchrun`` run).
+        batch_size: chunks per training step (over all ranks of a ``torchrun`` run; default: the kind's,
+            :func:`default_batch`).
         checkpoint, resume, logger, evaluate, eval_every: see :func:`torchrl_oat.training.fit`.
         device: where a learned tokenizer trains (and is returned); Bin and FAST stay on the CPU.
         **model_overrides: tokenizer constructor arguments (``width``, ``num_tokens``...); FASTER's
@@ -85,6 +95,7 @@ def train_tokenizer(
     if not tok.learned:  # Bin and FAST are CPU codecs (scipy, HF tokenizers)
         return tok.eval()
     tok.to(resolve_device(device))
+    batch_size = batch_size or default_batch(kind)
     buffer = windows.buffer("train", batch_size=distributed.local_batch(batch_size))  # this rank's share
 
     def batches():
