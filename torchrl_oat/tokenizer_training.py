@@ -95,7 +95,8 @@ def train_tokenizer(
     if not tok.learned:  # Bin and FAST are CPU codecs (scipy, HF tokenizers)
         return tok.eval()
     tok.to(resolve_device(device))
-    batch_size = batch_size or default_batch(kind)
+    if batch_size is None:
+        batch_size = default_batch(kind)
     buffer = windows.buffer("train", batch_size=distributed.local_batch(batch_size))  # this rank's share
 
     def batches():
