@@ -231,6 +231,7 @@ def plot(table: dict, path: Path) -> None:
     for k in sorted({int(k) for e in table.values() for k in e["by_k"] if k.isdigit()}):
         if not ks or k >= 1.25 * ks[-1]:  # a label per tick that has room on the log axis (FAST's 117 by Bin's 128)
             ks.append(k)
+    tokens = [m for m in table if m not in ("none", WALL)]
     for i, (method, entry) in enumerate(table.items()):
         rows = entry["by_k"]
         s = [rows[k]["success"] for k in rows]
@@ -238,7 +239,8 @@ def plot(table: dict, path: Path) -> None:
             ax.axhline(s[0]["mean"], color=f"C{i}", linestyle=":", label=f"continuous ({method})")
             ax.axhspan(s[0]["low"], s[0]["high"], color=f"C{i}", alpha=0.1)
             continue
-        x = [int(k) for k in rows]
+        dodge = 1.04 ** (tokens.index(method) - (len(tokens) - 1) / 2)  # methods at one k side by side, not on top
+        x = [int(k) * dodge for k in rows]
         ax.errorbar(x, [v["mean"] for v in s], yerr=[[v["mean"] - v["low"] for v in s], [v["high"] - v["mean"]
                     for v in s]], fmt="o-" if len(x) > 1 else "s", capsize=3, color=f"C{i}", label=method)
     ax.axhline(sum(e["expert_success"] for e in table.values()) / len(table), color="gray", linestyle="--",
