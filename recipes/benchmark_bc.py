@@ -40,7 +40,9 @@ from torchrl_oat.windows import HORIZON, NUM_EXEC
 
 ROOT = Path(__file__).resolve().parents[1]
 WALL = "none@wall"
-METHODS = ("oat", "oatx", "quest", "faster", "bin", "fast", "none", WALL)
+REGRESSORS = ("none", WALL)
+"""The continuous chunk regressors: at equal steps, and at the OAT run's training time."""
+METHODS = ("oat", "oatx", "quest", "faster", "bin", "fast", *REGRESSORS)
 """The methods; a tokenizer kind may also carry a block size, ``oat@b4``."""
 
 
@@ -49,14 +51,14 @@ def split_method(method: str) -> tuple[str, int]:
     kind, _, block = method.partition("@")
     if method == WALL or not block:
         return method, 1
-    if not (block.startswith("b") and block[1:].isdigit() and int(block[1:]) >= 1) or kind in ("none", WALL):
+    if not (block.startswith("b") and block[1:].isdigit() and int(block[1:]) >= 1) or kind in REGRESSORS:
         raise ValueError(f"{method!r}: a block size is written KIND@bN with a tokenizer kind, e.g. oat@b4")
     return kind, int(block[1:])
 
 
 @dataclass
 class Args:
-    tokenizers: list[str] = field(default_factory=lambda: ["oat", "oatx", "quest", "bin", "fast", "none", WALL])
+    tokenizers: list[str] = field(default_factory=lambda: ["oat", "oatx", "quest", "bin", "fast", *REGRESSORS])
     """What to run: tokenizer kinds, none (continuous, same policy steps) and none@wall (OAT's wall time)."""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     """Seeds: each draws its own demos, split, initialisation, batches and evaluation episodes."""
@@ -231,11 +233,11 @@ def plot(table: dict, path: Path) -> None:
     for k in sorted({int(k) for e in table.values() for k in e["by_k"] if k.isdigit()}):
         if not ks or k >= 1.25 * ks[-1]:  # a label per tick that has room on the log axis (FAST's 117 by Bin's 128)
             ks.append(k)
-    tokens = [m for m in table if m not in ("none", WALL)]
+    tokens = [m for m in table if m not in REGRESSORS]
     for i, (method, entry) in enumerate(table.items()):
         rows = entry["by_k"]
         s = [rows[k]["success"] for k in rows]
-        if method in ("none", WALL):  # one chunk regressor: a band across the plot
+        if method in REGRESSORS:  # one chunk regressor: a band across the plot
             ax.axhline(s[0]["mean"], color=f"C{i}", linestyle=":", label=f"continuous ({method})")
             ax.axhspan(s[0]["low"], s[0]["high"], color=f"C{i}", alpha=0.1)
             continue

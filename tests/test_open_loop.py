@@ -121,3 +121,24 @@ def test_position_costs_follow_where_each_id_sits_in_the_chunk():
     with pytest.raises(ValueError, match="fixed-length ids"):
         position_costs(ChunkAgent(ChunkPolicy(obs_dim=39, num_tasks=2, horizon=32, action_dim=4), suite="metaworld",
                                   tasks=TASKS, num_exec=8), w, normalizer=UNITS)
+
+
+def test_first_id_attribution_splits_the_error_at_the_first_id():
+    from torchrl_oat.open_loop import first_id_attribution
+
+    agent, w = token_agent(), windows()
+    drawn = first_id_attribution(agent, w, normalizer=UNITS, seed=2, batch=5)
+    again = first_id_attribution(agent, w, normalizer=UNITS, seed=2, batch=5)
+    assert drawn == pytest.approx(again, nan_ok=True, rel=0, abs=0) and drawn["windows"] == 12
+    assert drawn["first_agreement"] < 1.0 and drawn["executed_mse_first_wrong"] > 0
+    # an agent that writes the demo's ids: every swap is the demo's own decoding, and no window is wrong
+    ids = OATTokenize(agent.tokenizer)(w.clone()).get(keys.ACTION_TOKENS_KEY)
+    agent.actor = lambda prefix=None, greedy_after=None: Oracle(ids, 8)
+    exact = first_id_attribution(agent, w, normalizer=UNITS)
+    floor = open_loop_error(agent, w, normalizer=UNITS)["code_executed_mse"]
+    assert exact["first_agreement"] == 1.0 and exact["executed_mse_first_wrong"] != exact["executed_mse_first_wrong"]
+    for name in ("executed_mse", "first_only_mse", "demo_first_mse", "executed_mse_first_right"):
+        assert exact[name] == pytest.approx(floor, rel=1e-5)
+    with pytest.raises(ValueError, match="fixed-length ids"):
+        first_id_attribution(ChunkAgent(ChunkPolicy(obs_dim=39, num_tasks=2, horizon=32, action_dim=4),
+                                        suite="metaworld", tasks=TASKS, num_exec=8), w, normalizer=UNITS)

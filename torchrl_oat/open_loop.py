@@ -7,7 +7,8 @@ with the chunk the expert executed next. For a :class:`~torchrl_oat.agent.TokenA
 what the code loses (the tokenizer's reconstruction of the demo chunk from its own first ``k`` ids: the floor
 any policy of these ids meets) and what the policy's choice of ids adds, and the ids are compared position by
 position with the demo's. :func:`position_costs` prices each position alone: the error one wrong id there adds
-to the demo ids' own decoding.
+to the demo ids' own decoding; :func:`first_id_attribution` asks how much of the agent's error its first id
+accounts for.
 
 All errors are mean squared errors in normalised action units (each dimension's train range mapped to
 [-1, 1]), over the first ``num_exec`` steps (``executed_*``: what the env runs) or the whole chunk.
@@ -150,4 +151,51 @@ def position_costs(agent, windows: TensorDictBase, *, normalizer: ActionNormaliz
             "tail_cost": (sums["tail"] / wrong).tolist(), "cost": (sums["executed"] / n).tolist(), "windows": n}
 
 
-__all__ = ["open_loop_error", "position_costs"]
+def first_id_attribution(agent, windows: TensorDictBase, *, normalizer: ActionNormalizer, seed: int = 0,
+                         batch: int = 1024) -> dict:
+    """How much of a token agent's open-loop error its first id accounts for, on demo ``windows``.
+
+    The agent decides every window at its full length, sampling as evaluation does. Each decision is decoded
+    three ways and compared with the expert's executed actions: the agent's own ids; the demo's ids with only
+    the first replaced by the agent's (what a wrong first id costs alone); and the agent's ids with the demo's
+    first id (what the later ids cost once the first is right). If the first id were the bottleneck, the third
+    error would be small; if the later ids follow a wrong first one, it stays near the first.
+
+    Returns:
+        ``first_agreement`` (share of windows whose first id is the demo's); ``executed_mse`` (the agent's ids),
+        ``first_only_mse`` and ``demo_first_mse`` (the two swaps), ``executed_mse_first_right`` /
+        ``executed_mse_first_wrong`` (the agent's error on each side of the split; NaN where a side is empty),
+        ``median_executed_mse`` (the typical window); and ``windows``. All over the first ``num_exec`` steps.
+    """
+    _check_windows(windows, "first_id_attribution")
+    tok, steps = agent.tokenizer, agent.num_exec
+    if tok is None or tok.variable_length:
+        raise ValueError("first_id_attribution needs a token agent with fixed-length ids")
+    actor, device, tok_device = agent.actor(), module_device(agent.policy), module_device(tok)
+    parts = {name: [] for name in ("agent", "first_only", "demo_first", "right")}
+
+    def executed(ids: torch.Tensor, target: torch.Tensor) -> torch.Tensor:  # [b, K] -> [b]
+        chunk = normalizer.normalize(tok.decode(ids.to(tok_device)).float().cpu())
+        return ((chunk - target) ** 2)[:, :steps].mean((1, 2))
+
+    with torch.random.fork_rng(devices=[]), set_exploration_type(ExplorationType.RANDOM), torch.inference_mode():
+        torch.manual_seed(seed)
+        for part in windows.split(batch):
+            target = normalizer.normalize(part.get(keys.ACTION_CHUNK_KEY))  # [b, H, D]
+            ids = actor(part.select(keys.OBS_HISTORY, keys.TASK).to(device)).get(keys.ACTION_TOKENS_KEY).cpu()
+            demo = tok.encode(part.get(keys.ACTION_CHUNK_KEY).to(tok_device)).cpu()  # [b, K]
+            first_only, demo_first = demo.clone(), ids.clone()
+            first_only[:, 0], demo_first[:, 0] = ids[:, 0], demo[:, 0]
+            parts["agent"].append(executed(ids, target))
+            parts["first_only"].append(executed(first_only, target))
+            parts["demo_first"].append(executed(demo_first, target))
+            parts["right"].append(ids[:, 0] == demo[:, 0])
+    err, right = torch.cat(parts["agent"]).double(), torch.cat(parts["right"])
+    return {"first_agreement": float(right.double().mean()), "executed_mse": float(err.mean()),
+            "first_only_mse": float(torch.cat(parts["first_only"]).double().mean()),
+            "demo_first_mse": float(torch.cat(parts["demo_first"]).double().mean()),
+            "executed_mse_first_right": float(err[right].mean()), "executed_mse_first_wrong": float(err[~right].mean()),
+            "median_executed_mse": float(err.median()), "windows": windows.shape[0]}
+
+
+__all__ = ["first_id_attribution", "open_loop_error", "position_costs"]
