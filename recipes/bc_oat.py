@@ -31,7 +31,7 @@ from torchrl_oat.bc import TRAIN_DEFAULTS, train_policy
 from torchrl_oat.chunk_policy import ChunkPolicy
 from torchrl_oat.collectors import use_forkserver
 from torchrl_oat.config import make_config, parse_fields
-from torchrl_oat.demos import ensure_demos, load_demos, package_versions
+from torchrl_oat.demos import check_observation_size, ensure_demos, load_demos, package_versions
 from torchrl_oat.device import module_device, use_bf16
 from torchrl_oat.envs import QUICK_MAX_STEPS
 from torchrl_oat.evaluation import evaluate_agent
@@ -188,6 +188,10 @@ def main(args: Args) -> dict:
     if meta.get("styles", 1) != args.demo_styles:
         raise SystemExit(f"{demos_dir} holds demos with {meta.get('styles', 1)} styles, not --demo-styles "
                          f"{args.demo_styles}: pass another --demos-dir")
+    try:  # before any training: an agent of other observations could not be evaluated
+        check_observation_size(demos, demos_dir)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     print(f"demos: {meta['num_episodes']} episodes, {meta['num_transitions']} transitions in {demos_dir}")
     torch.manual_seed(args.seed)  # after the demos: a run that generates them trains as one that loads them
     windows = DemoWindows(demos, seed=args.seed, balance_tasks=args.balance_tasks)

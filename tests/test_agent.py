@@ -93,6 +93,12 @@ def test_agent_env_rolls_out_with_any_prefix_and_rejects_foreign_tasks():
     with pytest.raises(ValueError, match="not one of the agent's tasks"):
         agent.make_env("stick-pull")
     assert agent.env_transform(prefix=4).num_tokens == 4
+    # an agent of other observations (an earlier release's robosuite agents read 60-64 dims) is refused by size
+    wide = TokenAgent(agent.tokenizer, TokenPolicy(obs_dim=64, num_tasks=2, vocab_size=agent.tokenizer.vocab_size,
+                                                   num_tokens=8, width=32, depth=1), suite="metaworld", tasks=TASKS,
+                      num_exec=8)
+    with pytest.raises(ValueError, match="reads 64-d observations, but the metaworld envs .* write 39"):
+        wide.make_env("coffee-pull")
 
 
 def test_chunk_agent_has_no_prefix_and_round_trips(tmp_path):

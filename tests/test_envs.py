@@ -9,7 +9,7 @@ from torchrl_oat.envs import make_env, resolve_tasks
 
 @pytest.mark.parametrize(
     "suite,task,obs_dim,action_dim",
-    [("metaworld", "box-close", 39, 4), ("robosuite", "lift", 60, 7), ("dm_control", "cheetah-run", 17, 6)],
+    [("metaworld", "box-close", 39, 4), ("robosuite", "lift", 19, 7), ("dm_control", "cheetah-run", 17, 6)],
 )
 def test_check_env_specs_and_dtypes(suite, task, obs_dim, action_dim):
     env = make_env(suite, task, seed=0, max_steps=10)
@@ -62,7 +62,18 @@ def test_robosuite_task_set_pads_observations():
     env = make_env("robosuite", "lift", tasks="lift,stack", seed=0, max_steps=3)
     check_env_specs(env)
     obs = env.reset()["observation"]
-    assert obs.shape == (73,) and torch.all(obs[60:] == 0)
+    assert obs.shape == (32,) and torch.all(obs[19:] == 0)
+
+
+def test_observation_size_is_what_the_envs_write():
+    from torchrl_oat.envs import observation_size
+
+    assert observation_size("robosuite", "lift,stack") == make_env("robosuite", "lift", tasks="lift,stack").reset()[
+        "observation"].shape[-1] == 32
+    assert observation_size("dm_control", "point_mass-easy") == make_env("dm_control", "point_mass-easy").reset()[
+        "observation"].shape[-1]
+    with pytest.raises(ValueError, match="robosuite"):
+        observation_size("robosuite", "cheetah-run")
 
 
 def test_success_hold_terminates():

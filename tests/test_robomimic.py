@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchrl_oat.demos import generate_demos
+from torchrl_oat.demos import check_observation_size, generate_demos
 from torchrl_oat.robomimic import LOW_DIM_KEYS, export_robomimic, import_robomimic
 
 
@@ -62,8 +62,11 @@ def test_a_robomimic_low_dim_file_imports(tmp_path):
     nxt = demos.data["next", "observation"][demos.data["episode"] == 0]
     assert torch.equal(nxt[:-1], obs[1:]) and torch.equal(nxt[-1], obs[-1])
     assert demos.data["next", "success"].sum() == 2 and (demos.data["reset_seed"] == -1).all()
+    check_observation_size(demos, path)  # robomimic's low-dim observation is the env's: its agents can act there
     picked = import_robomimic(path, tmp_path / "d2", obs_keys=["object"])
     assert picked.data["observation"].shape == (35, 10)
+    with pytest.raises(ValueError, match="observations have 10 dims, but the robosuite envs of \\['lift'\\] write 19"):
+        check_observation_size(picked, tmp_path / "d2")
 
 
 def _drop_actions(data):

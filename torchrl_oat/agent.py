@@ -92,11 +92,15 @@ class Agent:
     def make_env(self, task: str, *, seed: int = 0, prefix: int | None = None, num_exec: int | None = None,
                  reward: str = "sum", max_steps: int | None = None) -> EnvBase:
         """An env for ``task`` (one of the agent's) that this agent drives: ``env.rollout(n, agent.actor(prefix))``."""
-        from torchrl_oat.envs import canonical_task
+        from torchrl_oat.envs import canonical_task, observation_size
         from torchrl_oat.evaluation import make_eval_env
 
         if canonical_task(self.suite, task) not in self.tasks:
             raise ValueError(f"task {task!r} is not one of the agent's tasks {self.tasks}")
+        if self.policy.config["obs_dim"] != observation_size(self.suite, self.tasks):
+            raise ValueError(f"the agent reads {self.policy.config['obs_dim']}-d observations, but the {self.suite} "
+                             f"envs of {self.tasks} write {observation_size(self.suite, self.tasks)} (an agent of an "
+                             "earlier release, or trained on demos imported with other observation keys)")
         self.check_prefix(prefix)
         transform = partial(self.env_transform, prefix=prefix, num_exec=num_exec, reward=reward)
         return make_eval_env(self.suite, task, tasks=self.tasks, transform=transform, obs_horizon=self.obs_horizon,

@@ -40,7 +40,7 @@ from tqdm.auto import tqdm
 
 from torchrl_oat import keys
 from torchrl_oat.checkpoint import write_atomic
-from torchrl_oat.envs import DEFAULT_MAX_STEPS, episode_seed, make_env, resolve_tasks
+from torchrl_oat.envs import DEFAULT_MAX_STEPS, episode_seed, make_env, observation_size, resolve_tasks
 from torchrl_oat.experts import check_experts, make_expert
 from torchrl_oat.experts.styles import StyledExpert, chunk_spread
 
@@ -245,6 +245,18 @@ def ensure_demos(suite: str, tasks: str | Sequence[str], *, episodes: int, out: 
             if not (out / "meta.json").exists():  # no one generated them while this run waited
                 return generate_demos(suite, tasks, episodes=episodes, out=out, **options)
     return load_demos(out)
+
+
+def check_observation_size(demos: Demos, where: str | os.PathLike) -> None:
+    """Raise ``ValueError`` unless the demos' observations have the size that their suite's envs write for their
+    task set: an agent trained on them could not act in those envs (demos of an earlier release, whose robosuite
+    env observed the joints too, or demos imported with other observation keys)."""
+    suite, tasks = demos.meta["suite"], demos.meta["tasks"]
+    have, want = demos.data[keys.OBS].shape[-1], observation_size(suite, tasks)
+    if have != want:
+        raise ValueError(f"{where}: the demos' observations have {have} dims, but the {suite} envs of {tasks} write "
+                         f"{want}; an agent trained on them could not act there. Regenerate the demos (remove the "
+                         "directory, or pass another --demos-dir)")
 
 
 def write_demos(data: TensorDict, meta: dict, out: str | os.PathLike, *, work_dir: Path | None = None) -> Demos:

@@ -85,6 +85,22 @@ def episode_seed(seed: int, task_index: int, episode: int) -> int:
     return int(np.random.SeedSequence([seed, task_index, episode]).generate_state(1)[0] >> 1)
 
 
+def observation_size(suite: str, tasks: str | Sequence[str]) -> int:
+    """The size of the observation every env of the task set ``tasks`` writes (the largest task's: the others are
+    zero-padded to it).
+
+    Examples:
+        >>> observation_size("metaworld", "mt4"), observation_size("robosuite", "lift,can")
+        (39, 23)
+    """
+    task_set = resolve_tasks(suite, tasks)
+    if suite == "metaworld":
+        return _mw.MetaWorldBackend.obs_dim
+    if suite == "robosuite":
+        return max(_rs.OBS_DIMS[t] for t in task_set)
+    return max(_dmc.dims(t)[0] for t in task_set)
+
+
 def make_env(
     suite: str,
     task: str,
@@ -123,7 +139,7 @@ def make_env(
         action_dim = backend.action_dim
     elif suite == "robosuite":
         backend = _rs.RobosuiteBackend(task)
-        obs_dim, action_dim = max(_rs.OBS_DIMS[t] for t in task_set), backend.action_dim
+        obs_dim, action_dim = observation_size(suite, task_set), backend.action_dim
     else:
         backend = _dmc.DMControlBackend(task)
         obs_dim, action_dim = (max(d) for d in zip(*(_dmc.dims(t) for t in task_set), strict=True))
@@ -141,4 +157,4 @@ def make_env(
 
 
 __all__ = ["DEFAULT_MAX_STEPS", "QUICK_MAX_STEPS", "SUITES", "TASK_SETS", "TaskEnv", "canonical_task", "episode_seed",
-           "make_env", "resolve_tasks", "valid_tasks"]
+           "make_env", "observation_size", "resolve_tasks", "valid_tasks"]

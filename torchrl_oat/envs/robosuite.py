@@ -1,8 +1,10 @@
 """robosuite 1.5 tasks (Panda, OSC_POSE, 20 Hz, low-dim state) as :class:`~torchrl_oat.envs.task_env.TaskEnv`
 backends.
 
-The observation is ``robot0_proprio-state`` followed by ``object-state`` (Lift 60-d, Stack 73-d, Can and
-Square 64-d); the action is 7-d (OSC_POSE delta pose + gripper) in [-1, 1]. ``hard_reset=False`` keeps resets
+The observation is robomimic's low-dim set: the end effector's position and quaternion, the gripper's joint
+positions and the task's ``object-state`` (:data:`OBS_KEYS`; Lift 19-d, Can and Square 23-d, Stack 32-d), the
+observation of robomimic's low-dim datasets, so that their demos (``recipes/import_demos.py``) and this env
+agree; the action is 7-d (OSC_POSE delta pose + gripper) in [-1, 1]. ``hard_reset=False`` keeps resets
 at milliseconds instead of rebuilding the model. robosuite draws object placements from the env's own
 ``np.random.Generator``; the backend reseeds that generator in place before each reset, so the same reset
 seed gives the same initial state.
@@ -16,7 +18,11 @@ import numpy as np
 
 TASKS = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare", "stack": "Stack"}
 """Short names → robosuite environment names."""
-OBS_DIMS = {"lift": 60, "can": 64, "square": 64, "stack": 73}
+OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object-state")
+"""The observation, in order: robomimic's low-dim keys (its ``object`` is robosuite's ``object-state``). The joint
+positions, velocities and accelerations of ``robot0_proprio-state`` are left out: with them (60–73 dims) the
+regressor succeeded less on the mean, on Lift by 0.26 (docs/simulators.md)."""
+OBS_DIMS = {"lift": 19, "can": 23, "square": 23, "stack": 32}
 """Flattened observation sizes (checked against the simulator when a backend is built)."""
 ROBOMIMIC = ("lift", "can", "square")
 """The paper's RoboMimic task set."""
@@ -58,7 +64,7 @@ class RobosuiteBackend:
 
     @staticmethod
     def _flatten(obs: dict) -> np.ndarray:
-        return np.concatenate([obs["robot0_proprio-state"], obs["object-state"]])
+        return np.concatenate([obs[key] for key in OBS_KEYS])
 
     def reset(self, seed: int) -> np.ndarray:
         # placement samplers hold a reference to env.rng: reseed it in place
