@@ -159,7 +159,7 @@ def first_id_attribution(agent, windows: TensorDictBase, *, normalizer: ActionNo
     three ways and compared with the expert's executed actions: the agent's own ids; the demo's ids with only
     the first replaced by the agent's (what a wrong first id costs alone); and the agent's ids with the demo's
     first id (what the later ids cost once the first is right). If the first id were the bottleneck, the third
-    error would be small; if the later ids follow a wrong first one, it stays near the first.
+    error would be small; if the later ids follow a wrong first one, it stays near the agent's own.
 
     Returns:
         ``first_agreement`` (share of windows whose first id is the demo's); ``executed_mse`` (the agent's ids),
