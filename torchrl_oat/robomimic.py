@@ -38,9 +38,11 @@ from tensordict import TensorDict
 
 from torchrl_oat import keys
 from torchrl_oat.demos import Demos, package_versions, write_demos
+from torchrl_oat.envs.robosuite import OBS_KEYS
 
-LOW_DIM_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
-"""robomimic's low-dimensional observation set, the default for files that do not hold ``observation``."""
+LOW_DIM_KEYS = tuple("object" if key == "object-state" else key for key in OBS_KEYS)
+"""robomimic's low-dimensional observation set, the default for files that do not hold ``observation``: the
+robosuite env's own observation under robomimic's names (its ``object`` is robosuite's ``object-state``)."""
 META_ATTR = "torchrl_oat_meta"
 ROBOSUITE_TYPE = 1  # robomimic's EnvType for robosuite
 
