@@ -97,10 +97,10 @@ class Agent:
 
         if canonical_task(self.suite, task) not in self.tasks:
             raise ValueError(f"task {task!r} is not one of the agent's tasks {self.tasks}")
-        if self.policy.config["obs_dim"] != observation_size(self.suite, self.tasks):
-            raise ValueError(f"the agent reads {self.policy.config['obs_dim']}-d observations, but the {self.suite} "
-                             f"envs of {self.tasks} write {observation_size(self.suite, self.tasks)} (an agent of an "
-                             "earlier release, or trained on demos imported with other observation keys)")
+        if (have := self.policy.config["obs_dim"]) != (want := observation_size(self.suite, self.tasks)):
+            raise ValueError(f"the agent reads {have}-d observations, but the {self.suite} envs of {self.tasks} write "
+                             f"{want} (an agent of an earlier release, or trained on demos imported with other "
+                             "observation keys)")
         self.check_prefix(prefix)
         transform = partial(self.env_transform, prefix=prefix, num_exec=num_exec, reward=reward)
         return make_eval_env(self.suite, task, tasks=self.tasks, transform=transform, obs_horizon=self.obs_horizon,

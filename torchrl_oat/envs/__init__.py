@@ -135,14 +135,14 @@ def make_env(
     if suite == "metaworld":
         if max_steps > _mw.MAX_PATH_LENGTH:
             raise ValueError(f"MetaWorld episodes last at most {_mw.MAX_PATH_LENGTH} steps, got {max_steps}")
-        backend, obs_dim = _mw.MetaWorldBackend(task), _mw.MetaWorldBackend.obs_dim
+        backend = _mw.MetaWorldBackend(task)
         action_dim = backend.action_dim
     elif suite == "robosuite":
         backend = _rs.RobosuiteBackend(task)
-        obs_dim, action_dim = observation_size(suite, task_set), backend.action_dim
+        action_dim = backend.action_dim
     else:
         backend = _dmc.DMControlBackend(task)
-        obs_dim, action_dim = (max(d) for d in zip(*(_dmc.dims(t) for t in task_set), strict=True))
+        action_dim = max(_dmc.dims(t)[1] for t in task_set)
     return TaskEnv(
         backend,
         task=task,
@@ -150,7 +150,7 @@ def make_env(
         num_tasks=len(task_set),
         max_steps=max_steps,
         success_hold=success_hold,
-        obs_dim=obs_dim,
+        obs_dim=observation_size(suite, task_set),
         action_dim=action_dim,
         seed=seed,
     )
