@@ -42,8 +42,7 @@ from torchrl_oat.policy import TokenPolicy
 from torchrl_oat.policy_config import TokenPolicyConfig
 from torchrl_oat.tokenizer_training import quick_fields, train_config, train_tokenizer
 from torchrl_oat.tokenizers import REGISTRY, load_tokenizer
-from torchrl_oat.tokenizers.factory import KINDS
-from torchrl_oat.tokenizers.oat_config import OAT_REFERENCE
+from torchrl_oat.tokenizers.factory import KINDS, PAPER_OBJECTIVES
 from torchrl_oat.training import TrainConfig, checkpoint_seconds
 from torchrl_oat.windows import HORIZON, NUM_EXEC, DemoWindows
 
@@ -68,8 +67,8 @@ class Args:
     """Tokenizer config overrides, ``field=value,...`` (e.g. ``patch_steps=8,levels=3`` for a 24-token FASTER;
     the run directory does not name them: pass --out)."""
     objective: str = "default"
-    """OAT's nested-dropout objective: default (the package's) or reference (the OAT paper's: one prefix per
-    sample, k uniform over {1, 2, 4, 8})."""
+    """default (the package's) or reference (the paper's: OAT's one prefix per sample, k uniform over {1, 2, 4, 8};
+    FASTER's L1 losses)."""
     tokenizer_steps: int | None = None
     """Tokenizer training steps (default: the kind's CPU-sized default)."""
     policy_steps: int = TRAIN_DEFAULTS["steps"]
@@ -130,8 +129,9 @@ def main(args: Args) -> dict:
         raise SystemExit(f"--tokenizer must be one of {', '.join(KINDS)}, none; got {args.tokenizer!r}")
     if args.objective not in ("default", "reference"):
         raise SystemExit(f"--objective must be default or reference, got {args.objective!r}")
-    if args.objective == "reference" and args.tokenizer != "oat":
-        raise SystemExit(f"--objective reference applies to --tokenizer oat, not {args.tokenizer!r}")
+    if args.objective == "reference" and args.tokenizer not in PAPER_OBJECTIVES:
+        raise SystemExit(f"--objective reference applies to --tokenizer {' or '.join(PAPER_OBJECTIVES)}, not "
+                         f"{args.tokenizer!r}")
     if args.block_size != 1 and args.tokenizer == "none":
         raise SystemExit("--block-size applies to token policies, not --tokenizer none")
     try:
@@ -210,10 +210,10 @@ def main(args: Args) -> dict:
             tok = load_tokenizer(tok_path)
             tok = tok.to(device) if tok.learned else tok
         else:
-            reference = OAT_REFERENCE if args.objective == "reference" else {}
+            reference = PAPER_OBJECTIVES[args.tokenizer] if args.objective == "reference" else {}
             overrides = {"bf16": args.bf16} | ({"steps": args.tokenizer_steps} if args.tokenizer_steps else {})
             model = quick_fields(args.tokenizer) if args.quick else {}
-            model |= reference  # OATConfig fields
+            model |= reference  # the kind's config fields
             model |= tok_fields
             tick = time.perf_counter() - (checkpoint_seconds(out / "tokenizer.ckpt") if args.resume else 0.0)
             tok = train_tokenizer(args.tokenizer, windows, cfg=train_config(args.tokenizer, **overrides),

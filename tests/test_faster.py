@@ -7,6 +7,7 @@ from hypothesis import strategies as st
 
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers import FASTERTokenizer, load_tokenizer
+from torchrl_oat.tokenizers.factory import PAPER_OBJECTIVES
 from torchrl_oat.tokenizers.faster import DIM_GROUPS, dct_matrix
 
 
@@ -106,13 +107,50 @@ def test_loss_trains_and_save_load_is_bit_exact(tmp_path):
     x = chunks(16)
     loss, info = tok.loss(x)
     loss.backward()
-    assert set(info) == {"l1", "dct_l1", "commit"} and torch.isfinite(loss)
+    assert set(info) == {"mse", "dct_mse", "commit"} and torch.isfinite(loss)
     assert tok.stem.weight.grad.abs().sum() > 0, "the straight-through gradient reaches the encoder"
     tok.eval()
     tok.save(tmp_path / "faster.pt")
     again = load_tokenizer(tmp_path / "faster.pt")
     ids = tok.encode(x)
     assert torch.equal(again.encode(x), ids) and torch.equal(again.decode(ids), tok.decode(ids))
+
+
+def test_squared_error_loss_is_the_time_and_dct_mse():
+    """``recon_loss="mse"``: the DCT is orthonormal, so its squared error equals the time one's; an unknown norm
+    is refused by name."""
+    x = chunks(16)
+    losses = {}
+    for norm in ("l1", "mse"):
+        tok = make(dim_groups=DIM_GROUPS["metaworld"], recon_loss=norm, dct_weight=0.5, quantize_dropout=False)
+        loss, info = tok.loss(x)
+        with torch.no_grad():
+            quantized, _, commit = tok.quantize(tok.latents(x))
+            err = tok.reconstruct(quantized) - x
+        losses[norm] = (loss, info, err, commit)
+    loss, info, err, commit = losses["mse"]
+    assert set(info) == {"mse", "dct_mse", "commit"}
+    assert info["mse"] == pytest.approx(err.pow(2).mean().item(), rel=1e-5)
+    assert info["dct_mse"] == pytest.approx(info["mse"], rel=1e-4)  # Parseval
+    assert loss.item() == pytest.approx(1.5 * err.pow(2).mean().item() + commit.item(), rel=1e-4)
+    loss, info, err, _ = losses["l1"]
+    assert info["l1"] == pytest.approx(err.abs().mean().item(), rel=1e-5)
+    assert info["dct_l1"] != pytest.approx(info["l1"], rel=1e-3)  # L1 is not preserved by the DCT
+    with pytest.raises(ValueError, match="recon_loss must be one of"):
+        make(recon_loss="l2")
+    # the package trains squared errors; the paper's L1 is the named objective bc_oat's --objective reference takes
+    assert make().config["recon_loss"] == "mse"
+    assert make(**PAPER_OBJECTIVES["faster"]).config["recon_loss"] == "l1"
+
+
+def test_a_file_saved_before_recon_loss_existed_reads_as_the_l1_it_trained(tmp_path):
+    tok = make()
+    payload = tok.payload()
+    del payload["config"]["recon_loss"]
+    old = FASTERTokenizer.from_payload(payload)
+    assert old.config["recon_loss"] == "l1" and make().config["recon_loss"] == "mse"
+    x = chunks(4)
+    assert torch.equal(old.encode(x), tok.encode(x))
 
 
 def test_seeded_tiny_faster_learns_a_small_batch():

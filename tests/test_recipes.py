@@ -346,7 +346,7 @@ def test_bc_oat_quick_on_dm_control(tmp_path):
                                                (["--device", "tpu"], "not a torch device name"),
                                                (["--objective", "paper"], "--objective must be default or"),
                                                (["--tokenizer", "oatx", "--objective", "reference"],
-                                                "applies to --tokenizer oat"),
+                                                "applies to --tokenizer oat or faster, not"),
                                                (["--tokenizer", "none", "--block-size", "2"],
                                                 "applies to token policies"),
                                                (["--tokenizer-fields", "levels"], "--tokenizer-fields"),

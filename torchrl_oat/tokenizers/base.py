@@ -45,6 +45,9 @@ class ChunkTokenizer(nn.Module):
     """Whether the tokenizer has weights trained by gradient descent (see :mod:`torchrl_oat.training`)."""
     lattice_ids: ClassVar[bool] = False
     """Whether the ids index an FSQ code lattice (OAT, OAT×, QueST): :meth:`id_codes` then gives each id's code."""
+    saved_before: ClassVar[dict[str, Any]] = {}
+    """Config fields whose default changed after files of this kind were saved without them, with the value such
+    a file was trained with: a file that lacks a field is read with this value, not today's default."""
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -208,7 +211,7 @@ class ChunkTokenizer(nn.Module):
         if cls is not ChunkTokenizer and not issubclass(REGISTRY[kind], cls):
             raise ValueError(f"{where} holds a {kind!r} tokenizer, not a {cls.kind!r} one")
         normalizer = ActionNormalizer(torch.zeros(payload["action_dim"]), torch.zeros(payload["action_dim"]))
-        tok = REGISTRY[kind](normalizer, payload["horizon"], **payload["config"])
+        tok = REGISTRY[kind](normalizer, payload["horizon"], **(REGISTRY[kind].saved_before | payload["config"]))
         try:
             tok.load_state_dict(payload["state_dict"])
         except RuntimeError as err:

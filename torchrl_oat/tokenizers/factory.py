@@ -15,8 +15,13 @@ from __future__ import annotations
 
 from torchrl_oat.normalize import ActionNormalizer
 from torchrl_oat.tokenizers.base import REGISTRY, ChunkTokenizer
+from torchrl_oat.tokenizers.faster import FASTER_PAPER
+from torchrl_oat.tokenizers.oat_config import OAT_REFERENCE
 
 KINDS = ("oat", "oatx", "quest", "faster", "bin", "fast")
+PAPER_OBJECTIVES: dict[str, dict] = {"oat": OAT_REFERENCE, "faster": FASTER_PAPER}
+"""The config fields that train a kind with its paper's objective where the package's default differs (OAT: the
+reference's prefix distribution; FASTER: L1 losses instead of squared errors)."""
 
 
 def build_tokenizer(kind: str, normalizer: ActionNormalizer, horizon: int, **overrides) -> ChunkTokenizer:

@@ -10,8 +10,9 @@ transformer layers over the quantised patch latents and a linear head back to th
 
 Ids are ordered **codebook-first**: all patches' level-1 ids, then all level-2 ids, ... — ``K = N_c · P``. A
 prefix of whole levels (``P``, ``2P``, ..., ``K`` ids) decodes, coarse to fine (:attr:`prefix_lengths`); other
-prefix lengths do not. Loss: L1 in time + ``dct_weight`` · L1 of the chunk's orthonormal DCT-II over time (a
-fixed matrix: differentiable and one matmul) + the codebook commitment loss.
+prefix lengths do not. Loss: the reconstruction error in time + ``dct_weight`` · the error of the chunk's
+orthonormal DCT-II over time (a fixed matrix: differentiable and one matmul) + the codebook commitment loss; the
+errors are squared by default (``recon_loss="mse"``) and L1 as in the paper with :data:`FASTER_PAPER`.
 
 Examples:
     >>> import torch
@@ -45,6 +46,11 @@ DIM_GROUPS: dict[str, tuple[tuple[int, ...], ...]] = {
     "robosuite": ((0, 1, 2), (3, 4, 5), (6,)),  # OSC_POSE: position, rotation, gripper
 }
 """Action-dimension groups by physical meaning, per simulator suite (``dim_groups`` defaults per suite)."""
+RECON_LOSSES = ("mse", "l1")
+"""The reconstruction error norms :class:`FASTERConfig` takes (``recon_loss``)."""
+FASTER_PAPER = {"recon_loss": "l1"}
+"""The fields that give the FASTER paper's loss (L1 in time and of the DCT) instead of this package's default
+squared error (16-19% lower validation MSE at the same budget on MetaWorld MT4, docs/faster.md)."""
 
 
 def dct_matrix(length: int) -> torch.Tensor:
@@ -86,8 +92,12 @@ class FASTERConfig:
     """Decoder transformer layers."""
     heads: int = 4
     """Attention heads."""
+    recon_loss: str = "mse"
+    """Reconstruction error norm: ``"mse"`` (squared error; the DCT is orthonormal, so its squared error equals the
+    time one's and the loss is ``(1 + dct_weight)`` · MSE) or ``"l1"`` (the paper's: L1 in time + ``dct_weight`` ·
+    L1 of the DCT; :data:`FASTER_PAPER`)."""
     dct_weight: float = 1.0
-    """Weight of the L1 loss on the DCT coefficients."""
+    """Weight of the loss on the DCT coefficients."""
     commitment: float = 0.25
     """Commitment loss weight."""
     ema_decay: float = 0.95
@@ -101,6 +111,8 @@ class FASTERConfig:
     def __post_init__(self):
         if self.dim_groups is not None:
             object.__setattr__(self, "dim_groups", tuple(tuple(int(i) for i in g) for g in self.dim_groups))
+        if self.recon_loss not in RECON_LOSSES:
+            raise ValueError(f"recon_loss must be one of {RECON_LOSSES}, got {self.recon_loss!r}")
         if self.patch_steps < 1 or self.levels < 1 or self.codebook_size < 2:
             raise ValueError(f"patch_steps and levels must be >= 1 and codebook_size >= 2, got {self.patch_steps}, "
                              f"{self.levels}, {self.codebook_size}")
@@ -122,6 +134,7 @@ class FASTERTokenizer(ChunkTokenizer):
 
     kind = "faster"
     learned = True
+    saved_before = {"recon_loss": "l1"}  # files saved before the field existed trained L1 losses
 
     def __init__(self, normalizer: ActionNormalizer, horizon: int = 32, config: FASTERConfig | None = None,
                  **fields):
@@ -138,7 +151,7 @@ class FASTERTokenizer(ChunkTokenizer):
         self.h, self.w, self.G = cfg.patch_steps, max(len(g) for g in groups), len(groups)
         self.T = horizon // self.h  # time patches
         self.P, self.levels, self.codebook_size = self.T * self.G, cfg.levels, cfg.codebook_size
-        self.dct_weight, self.commitment = cfg.dct_weight, cfg.commitment
+        self.dct_weight, self.commitment, self.recon_loss = cfg.dct_weight, cfg.commitment, cfg.recon_loss
         # image column of each (group, slot); padding slots point at a zero column D
         columns = [list(g) + [D] * (self.w - len(g)) for g in groups]
         self.register_buffer("columns", torch.tensor(columns).reshape(-1), persistent=False)  # [G * w]
@@ -212,13 +225,18 @@ class FASTERTokenizer(ChunkTokenizer):
         return self.unpatchify(self.head(self.dec_norm(h)).float())
 
     def loss(self, x: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        """L1 in time + ``dct_weight`` · L1 of the DCT + commitment, on a normalised batch ``[B, H, D]``."""
+        """The error in time + ``dct_weight`` · the error of the DCT (both L1, or both squared: ``recon_loss``)
+        + commitment, on a normalised batch ``[B, H, D]``."""
         quantized, _, commit = self.quantize(self.latents(x))
         err = self.reconstruct(quantized) - x  # [B, H, D]
-        l1 = err.abs().mean()
-        dct_l1 = (self.dct @ err).abs().mean()  # the DCT is linear: DCT(x̂) - DCT(x) = DCT(x̂ - x)
-        loss = l1 + self.dct_weight * dct_l1 + commit
-        return loss, {"l1": l1.item(), "dct_l1": dct_l1.item(), "commit": commit.item()}
+        dct_err = self.dct @ err  # the DCT is linear: DCT(x̂) - DCT(x) = DCT(x̂ - x)
+        if self.recon_loss == "l1":
+            time_loss, dct_loss = err.abs().mean(), dct_err.abs().mean()
+        else:
+            time_loss, dct_loss = err.pow(2).mean(), dct_err.pow(2).mean()
+        loss = time_loss + self.dct_weight * dct_loss + commit
+        name = self.recon_loss
+        return loss, {name: time_loss.item(), f"dct_{name}": dct_loss.item(), "commit": commit.item()}
 
     # -- ChunkTokenizer ------------------------------------------------------------------------------
     def _encode(self, x: torch.Tensor) -> torch.Tensor:
