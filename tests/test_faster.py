@@ -143,7 +143,7 @@ def test_squared_error_loss_is_the_time_and_dct_mse():
     assert make(**PAPER_OBJECTIVES["faster"]).config["recon_loss"] == "l1"
 
 
-def test_a_file_saved_before_recon_loss_existed_reads_as_the_l1_it_trained(tmp_path):
+def test_a_file_saved_before_recon_loss_existed_reads_as_the_l1_it_trained():
     tok = make()
     payload = tok.payload()
     del payload["config"]["recon_loss"]
